@@ -80,8 +80,12 @@ class FitSpec:
     smooth_hz : float or None
         Cut-off of a zero-phase low-pass applied to the states before differentiating [Hz].
     margin : float
-        Every eigenvalue of every ``A`` (and of the interpolated ``A(s)``) has real part
-        ``<= -margin`` [1/s].
+        Every eigenvalue of every ``A`` (and of the interpolated ``A(s)``, checked on 100
+        points per interval) has real part ``<= -margin`` [1/s]. Guaranteed: where the
+        least-squares bin misses it, the closest parameters that meet it are sought (SLSQP
+        on the eigenvalue constraints); where that stalls, the bin moves towards a model that
+        meets it by construction (its neighbour, or decoupled damped modes for the first
+        bin) only as far as needed. The report says how far (``towards_neighbour``).
     bin_width : float
         Runs whose mean winds round to the same multiple of ``bin_width`` [m/s] share a bin.
     start_wind : float or None
@@ -366,8 +370,14 @@ def _max_real(bp, Theta, pts) -> float:
     return max(float(np.max(np.linalg.eigvals(w * A + F).real)) for w, F in pts)
 
 
-def _project_stable(bp: _BinProblem, Theta_ref: np.ndarray, margin: float, pts, maxiter: int = 200):
-    """Closest parameters to ``Theta_ref`` (metric: scaled Gram matrix) meeting the margin."""
+def _project_stable(bp: _BinProblem, Theta_ref: np.ndarray, margin: float, pts, safe: np.ndarray,
+                    maxiter: int = 200):
+    """Closest parameters to ``Theta_ref`` (metric: scaled Gram matrix) meeting the margin.
+
+    SLSQP on the eigenvalue constraints first; where it stalls (the spectral abscissa is not
+    smooth), :func:`_homotopy_repair` moves the result towards ``safe``, which meets the
+    margin by construction, so the repair cannot fail.
+    """
     n_unk, n_reg = Theta_ref.shape
     Ts_ref = bp.to_scaled(Theta_ref)
     G = bp.G
@@ -404,23 +414,65 @@ def _project_stable(bp: _BinProblem, Theta_ref: np.ndarray, margin: float, pts, 
                    constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
                    options={"maxiter": maxiter, "ftol": 1e-12})
     Theta = bp.from_scaled(bp.unpack(res.x))
-    if _max_real(bp, Theta, pts) > -margin:
-        # SLSQP can stall on the non-smooth spectral abscissa: shrink the unstable part by
-        # bisection between the result and a strongly damped version of it.
-        Theta = _damp_until_stable(bp, Theta, margin, pts)
+    if not np.all(np.isfinite(Theta)) or _max_real(bp, Theta, pts) > -margin:
+        # from the stalled SLSQP point and from the unconstrained fit; keep the closer one
+        cands = [_homotopy_repair(bp, T0, safe, margin, pts)
+                 for T0 in (Theta, Theta_ref) if np.all(np.isfinite(T0))]
+        Theta = min(cands, key=lambda T: obj(bp.pack(bp.to_scaled(T)))[0])
     return Theta, int(res.nit)
 
 
-def _damp_until_stable(bp, Theta, margin, pts):
-    """Fallback repair: add velocity damping on the acceleration rows until stable."""
-    Th = Theta.copy()
-    for _ in range(60):
-        if _max_real(bp, Th, pts) <= -margin:
-            return Th
-        for r_i, r in enumerate(bp.rows):
-            if bp.mask[r_i, r]:  # diagonal feedback: the row's own rate (or own value, first order)
-                Th[r_i, r] -= 0.05 * max(1.0, abs(Th[r_i, r]))
-    raise DFSMError("stability repair failed: could not meet the eigenvalue margin")
+def _safe_theta(bp: _BinProblem, Theta: np.ndarray, margin: float) -> np.ndarray:
+    """Parameters that meet the margin by construction, as close to ``Theta`` as is simple.
+
+    The couplings between the mechanical states are dropped (their columns zeroed in the
+    unknown rows; inputs, lag states and offsets kept): ``A`` is then block triangular, each
+    second-order state a damped oscillator ``q'' = k q + c q'`` with ``k < 0`` and ``c`` chosen
+    so both roots have real part ``<= -2 margin``, each first-order state ``x' = a x`` with
+    ``a <= -2 margin``, and the lag states keep their known poles ``-1/tau``.
+    """
+    st = bp.st
+    n_s, n_so = len(st.states), len(st.second_order)
+    mech = n_s + n_so  # columns 0..mech-1: positions and rates; then the lag states
+    lag_poles = [-1.0 / tau for _, tau in st.lag_states]
+    if lag_poles and max(lag_poles) > -margin:
+        raise DFSMError(f"stability margin {margin:g} 1/s is larger than the pole of an input lag "
+                        f"({max(lag_poles):g} 1/s): lower FitSpec.margin or the lag time constants")
+    m2 = 2.0 * margin
+    S = np.array(Theta, dtype=float, copy=True)
+    S[:, :mech] = 0.0
+    names = st.state_names
+    for i, r in enumerate(bp.rows):
+        if r >= n_s:  # acceleration row of a second-order state
+            p, v = st.states.index(st.second_order[r - n_s]), r
+            b = max(-float(Theta[i, p]), m2 * m2)            # stiffness  -k > 0
+            a = min(max(-float(Theta[i, v]), 2.0 * m2), 2.0 * np.sqrt(b))  # damping -c in [4m, 2 sqrt(b)]
+            need = {p: -b, v: -a}
+        else:  # first-order state
+            need = {r: min(float(Theta[i, r]), -m2)}
+        for col, val in need.items():
+            if not bp.mask[i, col] and Theta[i, col] != val:
+                raise DFSMError(f"stability repair impossible: the row of {names[r]!r} may not depend on "
+                                f"{names[col]!r} (FitSpec.row_regressors), so its mode cannot be damped")
+            S[i, col] = val
+    return S
+
+
+def _homotopy_repair(bp: _BinProblem, Theta: np.ndarray, safe: np.ndarray, margin: float, pts,
+                     iters: int = 40) -> np.ndarray:
+    """``Theta + t (safe - Theta)`` with the smallest ``t`` in [0, 1] (bisection) that meets the
+    margin at every constraint point; ``safe`` meets it (``t = 1``), so this always succeeds."""
+    inner = -1.05 * margin  # a little inside, so points between the checked ones pass too
+
+    def ok(t):
+        return _max_real(bp, Theta + t * (safe - Theta), pts) <= inner
+    if not ok(1.0):
+        raise DFSMError("stability repair failed: the fallback model does not meet the eigenvalue margin")
+    lo, hi = 0.0, 1.0
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    return Theta + hi * (safe - Theta)
 
 
 class _Windows:
@@ -578,15 +630,23 @@ def _sim_cost(win, bp, Theta) -> float:
 
 
 def _fit_bin(bp: _BinProblem, spec: FitSpec, neighbour: dict | None, s_points: Sequence[float],
-             dt_data: float, prior: tuple[np.ndarray, float] | None = None, warm: np.ndarray | None = None) -> dict:
+             dt_data: float, prior: tuple[np.ndarray, float] | None = None, warm: np.ndarray | None = None,
+             guarantee: bool = False) -> dict:
+    """Fit one bin. With ``guarantee`` the result meets the margin on a dense set of points
+    of the interval to the neighbour (100 per interval, like :meth:`DFSM.max_real_eig`),
+    moving towards the neighbour where it must (see :func:`_homotopy_repair`)."""
     t0 = _time.perf_counter()
-    pts = _constraint_points(bp, None if neighbour is None else neighbour["A"], s_points)
+    nb_A = None if neighbour is None else neighbour["A"]
+    pts = _constraint_points(bp, nb_A, s_points)
     Theta_ls = bp.least_squares(prior)  # a prior (model being updated) regularizes short data
     A_ls, _, _ = bp.assemble(Theta_ls)
     ls_max_real = float(np.max(np.linalg.eigvals(A_ls).real))
+    # meets every constraint by construction: the neighbour itself (A(s) is then the
+    # neighbour's A all along the interval), or decoupled damped modes for the first bin
+    safe = neighbour["Theta"] if neighbour is not None else _safe_theta(bp, Theta_ls, spec.margin)
     proj_iters = 0
     if _max_real(bp, Theta_ls, pts) > -spec.margin:
-        Theta_stable, proj_iters = _project_stable(bp, Theta_ls, spec.margin, pts)
+        Theta_stable, proj_iters = _project_stable(bp, Theta_ls, spec.margin, pts, safe)
         repaired = True
     else:
         Theta_stable, repaired = Theta_ls, False
@@ -605,12 +665,20 @@ def _fit_bin(bp: _BinProblem, spec: FitSpec, neighbour: dict | None, s_points: S
         start = feasible[int(np.argmin(costs))]
         Theta_r, nfev, _ = _refine(bp, win, start, spec.margin, pts, spec.max_nfev, prior, spec.eq_weight)
         if _max_real(bp, Theta_r, pts) > -spec.margin:
-            Theta_r, it = _project_stable(bp, Theta_r, spec.margin, pts)
+            Theta_r, it = _project_stable(bp, Theta_r, spec.margin, pts, safe)
             proj_iters += it
         if _sim_cost(win, bp, Theta_r) < min(costs):
             Theta = Theta_r
         else:
             Theta = start
+    homotopy = 0.0
+    if guarantee and nb_A is not None:
+        dense = _constraint_points(bp, nb_A, np.linspace(0.0, 1.0, 101)[1:-1])
+        if _max_real(bp, Theta, dense) > -spec.margin:
+            fixed = _homotopy_repair(bp, Theta, safe, spec.margin, dense)
+            d = safe - Theta
+            homotopy = float(np.sum((fixed - Theta) * d) / max(np.sum(d * d), 1e-300))
+            Theta, repaired = fixed, True
     A, B, c = bp.assemble(Theta)
     # outputs by linear least squares on the same regressors
     sol, *_ = np.linalg.lstsq((bp.Phi / bp.sp[:, None]).T, bp.Y.T, rcond=None)
@@ -629,6 +697,8 @@ def _fit_bin(bp: _BinProblem, spec: FitSpec, neighbour: dict | None, s_points: S
         "ls_max_real": ls_max_real,
         "repaired": repaired,
         "projection_iterations": proj_iters,
+        # fraction of the way to the neighbour's parameters the interval guarantee had to go
+        "towards_neighbour": homotopy,
         "refine_nfev": nfev,
         "nrmse_xdot": dict(zip([f"d({n})" for n in unk_names], map(float, bp.eq_nrmse(Theta)))),
         "nrmse_y": dict(zip(st.outputs, map(float, nrmse_y))),
@@ -711,12 +781,15 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
             warm = _theta_from_matrices(st, pm["A"], pm["B"], pm["c"])
             if prior_weight > 0:
                 pri = (warm, prior_weight)
-        for attempt in range(4):
-            res = _fit_bin(bp, spec, None if nb is None else results[nb], s_points, dt_data, pri, warm)
+        n_attempts = 4
+        for attempt in range(n_attempts):
+            # more interpolation points each attempt; the last one guarantees the interval
+            res = _fit_bin(bp, spec, None if nb is None else results[nb], s_points, dt_data, pri, warm,
+                           guarantee=attempt == n_attempts - 1)
             if nb is None:
                 break
-            worst = _interval_worst(results[nb]["A"], res["A"], 40)
-            if worst <= -spec.margin * 0.5:
+            worst = _interval_worst(results[nb]["A"], res["A"], 101)
+            if worst <= -spec.margin:
                 break
             s_points = sorted(set(s_points) | set(np.linspace(0.05, 0.95, 10 * (attempt + 2)).round(3)))
         res["report"]["wind"] = float(winds[i])
@@ -733,6 +806,9 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
         dt=dt_data, schedule_tau=spec.schedule_tau,
     )
     worst, at = model.max_real_eig()
+    if not worst <= -spec.margin:  # cannot happen: every bin and interval was checked densely
+        raise DFSMError(f"internal: fitted model has an eigenvalue with real part {worst:.3g} 1/s at "
+                        f"wind {at:.2f} m/s (margin {spec.margin:g})")
     model.report = {
         "bins": [results[i]["report"] for i in order],
         "max_real_eig_grid": worst,

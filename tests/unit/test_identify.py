@@ -182,3 +182,83 @@ def test_update_from_short_noisy_runs_beats_a_cold_fit_of_the_same_runs():
     e_warm, e_cold = err(warm), err(cold)
     assert e_warm < 0.75 * e_cold, (e_warm, e_cold)  # measured: 1.14 vs 1.75
     assert warm.report["max_real_eig_grid"] < 0
+
+
+@pytest.mark.parametrize("margin", [1e-3, 0.02, 0.1])
+def test_stability_repair_never_fails_whatever_the_margin(margin):
+    """Up to a margin well beyond what the data support, the fit comes back stable on the grid."""
+    sysm = known_lpv_system(WINDS, unstable_at=14.0)
+    runs = [simulate_known(sysm, w, 300.0, 0.02, seed=3) for w in WINDS]
+    model = fit_dfsm(runs, exact_spec(margin=margin))
+    worst, _ = model.max_real_eig(n_grid=800)
+    assert worst <= -margin * (1 - 1e-6), f"margin {margin}: max real eigenvalue over the grid {worst}"
+    assert all(rep["repaired"] for rep in model.report["bins"]) or margin < 0.01
+
+
+def test_fallback_model_meets_the_margin_and_homotopy_is_minimal():
+    from dfsm_core.identify import _BinProblem, _homotopy_repair, _max_real, _safe_theta
+    sysm = known_lpv_system(WINDS, unstable_at=14.0)
+    spec = exact_spec(margin=0.05).resolved()
+    st = spec.structure()
+    bp = _BinProblem([prepare_run(simulate_known(sysm, 14.0, 300.0, 0.02, seed=3), st, spec)], st)
+    Theta = bp.least_squares()
+    pts = [(1.0, np.zeros((st.n_x, st.n_x)))]
+    assert _max_real(bp, Theta, pts) > 0
+    safe = _safe_theta(bp, Theta, 0.05)
+    assert _max_real(bp, safe, pts) <= -0.1 + 1e-12  # 2 x margin by construction
+    fixed = _homotopy_repair(bp, Theta, safe, 0.05, pts)
+    assert _max_real(bp, fixed, pts) <= -0.05
+    # minimal: a little less of the way towards the fallback misses the margin
+    t = np.sum((fixed - Theta) * (safe - Theta)) / np.sum((safe - Theta) ** 2)
+    assert 0 < t < 1
+    assert _max_real(bp, Theta + 0.98 * t * (safe - Theta), pts) > -0.05 * 1.05
+
+
+def test_repair_that_the_structure_forbids_names_the_row():
+    from dfsm_core import DFSMError
+    sysm = known_lpv_system(WINDS, unstable_at=14.0)
+    runs = [simulate_known(sysm, 14.0, 300.0, 0.02, seed=3)]
+    st_names = exact_spec().resolved(runs).structure()
+    second = st_names.second_order[0]
+    # the acceleration row of the first second-order state may not depend on its own rate
+    regs = [n for n in st_names.regressor_names if n not in (f"d_{second}", "1")]
+    spec = exact_spec(margin=0.3, row_regressors={second: regs})
+    with pytest.raises(DFSMError, match=rf"row of 'd_{second}' may not depend on 'd_{second}'"):
+        fit_dfsm(runs, spec)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("margin", [1e-3, 0.02])
+def test_reference_plant_runs_fit_stable_at_any_margin(margin):
+    """The case that used to fail: closed-loop reference-plant runs at rated-region winds,
+    whose least-squares tower mode is unstable; the repair must not fail at any margin."""
+    from dfsm_core.loadcases import dlc16_set
+    from dfsm_core.optimize import InMemoryCache
+    from dfsm_core.optimize.evaluators import ControllerEvaluator
+    cases = dlc16_set((10.0, 14.0, 18.0), 1, 250.0, 0.05, transient=50.0)
+    ev = ControllerEvaluator(cases, cache=InMemoryCache())
+    res, runs = ev.simulate_runs({"omega_pc": 0.18, "zeta_pc": 2.2, "Fl_Kp": -4.9, "ptfm_freq": 0.2}, "high")
+    assert not res.failed
+    model = fit_dfsm(runs, FitSpec(margin=margin, transient=50.0))
+    assert any(b["ls_max_real"] > 0 for b in model.report["bins"]), "expected an unstable least-squares bin"
+    worst, _ = model.max_real_eig(n_grid=800)
+    assert worst <= -margin * (1 - 1e-6)
+
+
+@pytest.mark.slow
+def test_warm_started_refinement_needs_no_more_iterations_than_a_cold_one():
+    """With the simulation-error refinement on (the iterative part of the fit), the update
+    warm-started from the nominal model reaches a lower simulation error than a cold fit of
+    the same short, noisy runs, in no more Jacobian evaluations (measured 16 vs 18)."""
+    base = known_lpv_system(WINDS)
+    nominal = fit_dfsm([simulate_known(base, w, 400.0, 0.02, seed=s) for w in WINDS for s in (1, 2)],
+                       exact_spec(refine=True))
+    changed = known_lpv_system(WINDS, pitch_stiffness_scale=1.05)
+    new = [simulate_known(changed, w, 200.0, 0.02, seed=9, noise=0.01) for w in WINDS]
+    spec = exact_spec(refine=True, smooth_hz=1.0)
+    cold = fit_dfsm(new, spec)
+    warm = update_dfsm(nominal, new, spec, prior_weight=0.0)
+    nfev = [sum(b["refine_nfev"] for b in m.report["bins"]) for m in (warm, cold)]
+    cost = [sum(b["sim_cost"] for b in m.report["bins"]) for m in (warm, cold)]
+    assert nfev[0] <= nfev[1], nfev
+    assert cost[0] < cost[1], cost
