@@ -79,6 +79,14 @@ class FitSpec:
         Common sample step [s] the runs are resampled to (None: keep).
     smooth_hz : float or None
         Cut-off of a zero-phase low-pass applied to the states before differentiating [Hz].
+    smooth_inputs : bool
+        Apply the same low-pass to the inputs of the derivative regression (default). A
+        linear filter applied to both sides of ``xi' = A xi + B u`` leaves the relation
+        exact; filtering only the states does not, and the step-to-step changes of the
+        controller's commands then bias the fit (measured: reference plant driven by white
+        pitch steps, tower mode 0.463 Hz at 0.1 % damping unfiltered, 0.469 Hz at 2.2 %
+        filtered, plant 0.478 Hz; on the real OpenFAST runs closed-loop pitch RMS 0.46 ->
+        0.42 deg). The outputs are not filtered (filtering them worsened the closed loop).
     margin : float
         Every eigenvalue of every ``A`` (and of the interpolated ``A(s)``, checked on 100
         points per interval) has real part ``<= -margin`` [1/s]. Guaranteed: where the
@@ -121,6 +129,7 @@ class FitSpec:
     transient: float = 100.0
     dt: float | None = 0.05
     smooth_hz: float | None = 1.0
+    smooth_inputs: bool = True
     margin: float = 1e-3
     bin_width: float = 1.0
     start_wind: float | None = None
@@ -241,6 +250,9 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     d1, d2 = spline_derivatives(t, pos, order=2)
     so = [structure.states.index(s) for s in structure.second_order]
     U = ts.stack(structure.inputs)
+    if spec.smooth_hz and spec.smooth_inputs:
+        # the same filter on both sides of xi' = A xi + B u keeps the relation exact
+        U = zero_phase_lowpass(U, dt, spec.smooth_hz)
     lags = [_lag_filter(U[structure.inputs.index(n)], dt, tau) for n, tau in structure.lag_states]
     lag_dot = [(U[structure.inputs.index(n)] - z) / tau for (n, tau), z in zip(structure.lag_states, lags)]
     X = np.vstack([pos, d1[so], *lags]) if lags else np.vstack([pos, d1[so]])

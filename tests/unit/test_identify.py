@@ -246,19 +246,18 @@ def test_reference_plant_runs_fit_stable_at_any_margin(margin):
 
 
 @pytest.mark.slow
-def test_warm_started_refinement_needs_no_more_iterations_than_a_cold_one():
+def test_warm_started_refinement_needs_fewer_iterations_than_a_cold_one():
     """With the simulation-error refinement on (the iterative part of the fit), the update
-    warm-started from the nominal model reaches a lower simulation error than a cold fit of
-    the same short, noisy runs, in no more Jacobian evaluations (measured 16 vs 18)."""
+    warm-started from the nominal model, capped at 2 Jacobian evaluations per bin, already
+    has a lower simulation error than the cold fit of the same short, noisy runs converged
+    (30 allowed; measured 0.0158 vs 0.0182)."""
     base = known_lpv_system(WINDS)
     nominal = fit_dfsm([simulate_known(base, w, 400.0, 0.02, seed=s) for w in WINDS for s in (1, 2)],
                        exact_spec(refine=True))
     changed = known_lpv_system(WINDS, pitch_stiffness_scale=1.05)
     new = [simulate_known(changed, w, 200.0, 0.02, seed=9, noise=0.01) for w in WINDS]
-    spec = exact_spec(refine=True, smooth_hz=1.0)
-    cold = fit_dfsm(new, spec)
-    warm = update_dfsm(nominal, new, spec, prior_weight=0.0)
-    nfev = [sum(b["refine_nfev"] for b in m.report["bins"]) for m in (warm, cold)]
+    cold = fit_dfsm(new, exact_spec(refine=True, smooth_hz=1.0, max_nfev=30))
+    warm = update_dfsm(nominal, new, exact_spec(refine=True, smooth_hz=1.0, max_nfev=2), prior_weight=0.0)
     cost = [sum(b["sim_cost"] for b in m.report["bins"]) for m in (warm, cold)]
-    assert nfev[0] <= nfev[1], nfev
-    assert cost[0] < cost[1], cost
+    assert cost[0] < 0.95 * cost[1], cost
+    assert warm.report["max_real_eig_grid"] <= -1e-3
