@@ -34,8 +34,9 @@ def quiet_fortran():
         os.close(devnull)
 
 
-def fit_and_validate(train, valid, discon, t_start: float = 100.0):
-    """Fit a DFSM (default FitSpec) and replay ``valid`` in closed loop with the real ROSCO.
+def fit_and_validate(train, valid, discon, t_start: float = 100.0, fit: dict | None = None):
+    """Fit a DFSM (default FitSpec, or these fields) and replay ``valid`` in closed loop with
+    the real ROSCO.
 
     Returns ``(model, report, fit_seconds)`` and prints the fit line.
     """
@@ -46,7 +47,7 @@ def fit_and_validate(train, valid, discon, t_start: float = 100.0):
     from dfsm_core.validate import validate_dfsm
 
     t0 = time.perf_counter()
-    model = fit_dfsm(train, FitSpec())
+    model = fit_dfsm(train, FitSpec.from_dict(dict(fit or {})))
     fit_s = time.perf_counter() - t0
     print(f"DFSM fitted on {len(train)} runs in {fit_s:.2f} s; wind input {model.structure.inputs[0]}; "
           f"max Re(eig) on the grid {model.report['max_real_eig_grid']:+.4f} 1/s")

@@ -50,6 +50,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--test-seeds", type=int, default=2)
     ap.add_argument("--duration", type=float, default=400.0)
     ap.add_argument("--dt", type=float, default=0.025)
+    ap.add_argument("--emphasis", type=float, nargs=2, metavar=("F_HZ", "GAIN"), default=None,
+                    help="FitSpec.emphasis (default: off, the default FitSpec)")
     args = ap.parse_args(argv)
     discon = shared_data() / "openfast" / "DISCON.IN"
     train_cases = [LoadCase(w, seed=100 * int(w) + s, duration=args.duration, dt=args.dt)
@@ -62,7 +64,8 @@ def main(argv=None) -> dict:
     hf_s = time.perf_counter() - t0
     print(f"high fidelity (reference plant + ROSCO): {len(train)} training and {len(test)} test runs "
           f"of {args.duration:g} s in {hf_s:.1f} s")
-    model, rep, fit_s = fit_and_validate(train, test, discon)
+    fit = {} if args.emphasis is None else {"emphasis": list(args.emphasis)}
+    model, rep, fit_s = fit_and_validate(train, test, discon, fit=fit)
     print(f"\n{'run':<26}{'pitch MSE':>10}{'power mean':>11}{'power range':>12}{'DEL err':>9}")
     for r in rep.runs:
         if r["failed"]:
@@ -84,6 +87,7 @@ def main(argv=None) -> dict:
         "runs_test": len(test),
         "fit_s": round(fit_s, 3),
         "hf_s": round(hf_s, 1),
+        "emphasis": args.emphasis,
     }
     print(json.dumps(result))
     return result

@@ -32,7 +32,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 from scipy.linalg import eig, expm
 from scipy.optimize import minimize
-from scipy.signal import lfilter
+from scipy.signal import butter, lfilter, sosfiltfilt
 
 from . import __version__
 from ._validation import DataError, DFSMError
@@ -87,6 +87,16 @@ class FitSpec:
         pitch steps, tower mode 0.463 Hz at 0.1 % damping unfiltered, 0.469 Hz at 2.2 %
         filtered, plant 0.478 Hz; on the real OpenFAST runs closed-loop pitch RMS 0.46 ->
         0.42 deg). The outputs are not filtered (filtering them worsened the closed loop).
+    emphasis : (float, float) or None
+        ``(f_hz, gain)``: weigh the derivative regression towards content above ``f_hz``
+        (regressors and targets ``v + gain * highpass(v)``, 2nd-order zero-phase
+        Butterworth). On closed-loop data the plain fit trades the lightly damped tower
+        mode for the quasi-static balance at low frequency; measured on reference-plant runs
+        at 10-18 m/s: plain fit 0.34-0.45 Hz with zero damping (the plant: 0.478 Hz),
+        ``(0.3, 3)`` 0.46-0.48 Hz at 1.4-2.1 % with no repair needed, and in closed loop
+        (``benchmarks.validation``) tower-base DEL error 19 % -> 7 %. On the real OpenFAST
+        runs it made 2 of 3 validation runs fail, so it is off by default; the example
+        studies on the reference plant turn it on.
     margin : float
         Every eigenvalue of every ``A`` (and of the interpolated ``A(s)``, checked on 100
         points per interval) has real part ``<= -margin`` [1/s]. Guaranteed: where the
@@ -130,6 +140,7 @@ class FitSpec:
     dt: float | None = 0.05
     smooth_hz: float | None = 1.0
     smooth_inputs: bool = True
+    emphasis: Sequence[float] | None = None
     margin: float = 1e-3
     bin_width: float = 1.0
     start_wind: float | None = None
@@ -141,6 +152,15 @@ class FitSpec:
     eq_weight: float = 0.05
     schedule_tau: float = 30.0
     min_duration: float = 60.0
+
+    def __post_init__(self) -> None:
+        if self.emphasis is not None:
+            e = self.emphasis
+            ok = isinstance(e, (list, tuple)) and len(e) == 2 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in e)
+            if not ok:
+                raise DFSMError(f"fit spec: emphasis must be [f_hz, gain], two positive numbers; got {e!r}")
+            self.emphasis = (float(e[0]), float(e[1]))
 
     def resolved(self, runs: Sequence[TimeSeries] = ()) -> "FitSpec":
         """A copy with the data-dependent defaults (``inputs``, ``row_regressors``) filled in."""
@@ -269,7 +289,7 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
 class _BinProblem:
     """Scaled regression data and structure of one bin."""
 
-    def __init__(self, runs: list[RunData], st: ModelStructure):
+    def __init__(self, runs: list[RunData], st: ModelStructure, emphasis: Sequence[float] | None = None):
         self.st = st
         self.runs = runs
         self.rows = st.unknown_rows
@@ -277,6 +297,20 @@ class _BinProblem:
         U = np.hstack([r.U for r in runs])
         self.Phi = np.vstack([X, U, np.ones((1, X.shape[1]))])  # (n_reg, N)
         self.T = np.hstack([r.Xdot[self.rows] for r in runs])      # (n_unk, N)
+        # what the derivative regression weighs (FitSpec.emphasis): v + g * highpass(v), run
+        # by run; the same linear filter on regressors and targets keeps the relation exact
+        # and only reweighs it. Reports (equation error) and the output fit use the raw data.
+        self.Phi_w, self.T_w = self.Phi, self.T
+        if emphasis:
+            f_hz, gain = float(emphasis[0]), float(emphasis[1])
+            pw, tw = [], []
+            for r in runs:
+                sos = butter(2, f_hz, "highpass", fs=1.0 / float(np.median(np.diff(r.t))), output="sos")
+                phi = np.vstack([r.X, r.U])
+                pw.append(phi + gain * sosfiltfilt(sos, phi, axis=1))
+                tw.append(r.Xdot[self.rows] + gain * sosfiltfilt(sos, r.Xdot[self.rows], axis=1))
+            self.Phi_w = np.vstack([np.hstack(pw), np.ones((1, X.shape[1]))])
+            self.T_w = np.hstack(tw)
         self.Y = np.hstack([r.Y for r in runs])
         # scaling: regressors by their std (constant column by 1), targets by their std
         sp = self.Phi.std(axis=1)
@@ -286,7 +320,7 @@ class _BinProblem:
         stt = self.T.std(axis=1)
         stt[stt == 0] = 1.0
         self.st_t = stt
-        Ps = self.Phi / sp[:, None]
+        Ps = self.Phi_w / sp[:, None]
         self.G = Ps @ Ps.T / Ps.shape[1]
         self.A0, self.B0 = st.known_part()
         self.n_x, self.n_u = st.n_x, st.n_u
@@ -319,8 +353,8 @@ class _BinProblem:
         """
         if prior is None and getattr(self, "_ls", None) is not None:
             return self._ls
-        Ps = self.Phi / self.sp[:, None]
-        Ts = self.T / self.st_t[:, None]
+        Ps = self.Phi_w / self.sp[:, None]
+        Ts = self.T_w / self.st_t[:, None]
         N = Ps.shape[1]
         out = np.zeros(self.mask.shape)
         ref = None if prior is None else self.to_scaled(prior[0])
@@ -786,7 +820,7 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
     results: dict[int, dict] = {}
     s_points = [0.25, 0.5, 0.75]
     for i, nb in _walk_order(len(keys), start):
-        bp = _BinProblem(groups[keys[i]], st)
+        bp = _BinProblem(groups[keys[i]], st, spec.emphasis)
         warm = pri = None
         if prior is not None:
             pm = prior.matrices(winds[i])

@@ -227,11 +227,9 @@ def test_repair_that_the_structure_forbids_names_the_row():
         fit_dfsm(runs, spec)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("margin", [1e-3, 0.02])
-def test_reference_plant_runs_fit_stable_at_any_margin(margin):
-    """The case that used to fail: closed-loop reference-plant runs at rated-region winds,
-    whose least-squares tower mode is unstable; the repair must not fail at any margin."""
+@pytest.fixture(scope="module")
+def reference_runs():
+    """Closed-loop reference-plant runs (ROSCO-tuned controller) at rated-region winds."""
     from dfsm_core.loadcases import dlc16_set
     from dfsm_core.optimize import InMemoryCache
     from dfsm_core.optimize.evaluators import ControllerEvaluator
@@ -239,10 +237,50 @@ def test_reference_plant_runs_fit_stable_at_any_margin(margin):
     ev = ControllerEvaluator(cases, cache=InMemoryCache())
     res, runs = ev.simulate_runs({"omega_pc": 0.18, "zeta_pc": 2.2, "Fl_Kp": -4.9, "ptfm_freq": 0.2}, "high")
     assert not res.failed
-    model = fit_dfsm(runs, FitSpec(margin=margin, transient=50.0))
+    return runs
+
+
+def _tower_mode(model):
+    out = []
+    for b in model.report["bins"]:
+        md = b["modes"]
+        k = int(np.argmax(md["frequency_hz"]))
+        out.append((md["frequency_hz"][k], md["damping"][k]))
+    return np.array(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("margin", [1e-3, 0.02])
+def test_reference_plant_runs_fit_stable_at_any_margin(reference_runs, margin):
+    """The case that used to fail: closed-loop reference-plant runs at rated-region winds,
+    whose least-squares tower mode is unstable; the repair must not fail at any margin."""
+    model = fit_dfsm(reference_runs, FitSpec(margin=margin, transient=50.0))
     assert any(b["ls_max_real"] > 0 for b in model.report["bins"]), "expected an unstable least-squares bin"
     worst, _ = model.max_real_eig(n_grid=800)
     assert worst <= -margin * (1 - 1e-6)
+
+
+@pytest.mark.slow
+def test_emphasis_recovers_the_tower_mode_from_closed_loop_runs(reference_runs):
+    """Weighing the regression towards content above 0.3 Hz recovers the plant's tower mode
+    (natural frequency from the plant itself) with positive damping and no repair."""
+    from dfsm_core.plants.reference import ReferencePlant
+    f_plant = 1.0 / ReferencePlant().natural_periods()["tower_fa"]
+    plain = _tower_mode(fit_dfsm(reference_runs, FitSpec(transient=50.0)))
+    model = fit_dfsm(reference_runs, FitSpec(transient=50.0, emphasis=(0.3, 3.0)))
+    weighted = _tower_mode(model)
+    assert np.abs(plain[:, 0] / f_plant - 1).max() > 0.05, plain
+    np.testing.assert_allclose(weighted[:, 0], f_plant, rtol=0.05)
+    assert weighted[:, 1].min() > 0.005, weighted
+    assert not any(b["repaired"] for b in model.report["bins"])
+
+
+def test_emphasis_must_be_two_positive_numbers():
+    from dfsm_core import DFSMError
+    for bad in ([0.3], (0.3, -1.0), ("a", 2), (0.3, float("nan"))):
+        with pytest.raises(DFSMError, match="emphasis must be"):
+            FitSpec.from_dict({"emphasis": bad})
+    assert FitSpec.from_dict({"emphasis": [0.3, 3]}).emphasis == (0.3, 3.0)
 
 
 @pytest.mark.slow
@@ -261,3 +299,16 @@ def test_warm_started_refinement_needs_fewer_iterations_than_a_cold_one():
     cost = [sum(b["sim_cost"] for b in m.report["bins"]) for m in (warm, cold)]
     assert cost[0] < 0.95 * cost[1], cost
     assert warm.report["max_real_eig_grid"] <= -1e-3
+
+
+def test_emphasis_keeps_an_exact_relation_exact(known):
+    """The reweighting filters both sides of xi' = A xi + B u: noise-free data still give the
+    true matrices."""
+    sysm, runs = known
+    model = fit_dfsm(runs, exact_spec(emphasis=(0.3, 3.0)))
+    rows = model.structure.unknown_rows
+    for i, w in enumerate(WINDS):
+        true = _theta(sysm.A[i], sysm.B[i], sysm.c[i], rows)
+        got = _theta(model.A[i], model.B[i], model.c[i], rows)
+        rel = np.abs(got - true) / np.abs(true).max(axis=1, keepdims=True)
+        assert rel.max() < 5e-3, f"bin {w}: max row-relative error of [A|B|c] {rel.max():.2e}"
