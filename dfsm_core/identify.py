@@ -94,9 +94,11 @@ class FitSpec:
         mode for the quasi-static balance at low frequency; measured on reference-plant runs
         at 10-18 m/s: plain fit 0.34-0.45 Hz with zero damping (the plant: 0.478 Hz),
         ``(0.3, 3)`` 0.46-0.48 Hz at 1.4-2.1 % with no repair needed, and in closed loop
-        (``benchmarks.validation``) tower-base DEL error 19 % -> 7 %. On the real OpenFAST
-        runs it made 2 of 3 validation runs fail, so it is off by default; the example
-        studies on the reference plant turn it on.
+        (``benchmarks.validation``) tower-base DEL error 19 % -> 7 %. But on the real
+        OpenFAST runs it made 2 of 3 validation runs fail, and in
+        ``benchmarks.multifidelity`` (shorter runs at 0.05 s) the DFSM's DEL_t at the initial
+        point was 23 % high and the multi-fidelity optimum 15 % worse than without it, so it
+        is off by default: an option to try and validate, not a setting to trust.
     margin : float
         Every eigenvalue of every ``A`` (and of the interpolated ``A(s)``, checked on 100
         points per interval) has real part ``<= -margin`` [1/s]. Guaranteed: where the
