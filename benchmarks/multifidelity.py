@@ -62,6 +62,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--max-evals", type=int, default=80, help="budget of the single-fidelity runs")
     ap.add_argument("--mf-max-hf", type=int, default=MF_MAX_HF)
     ap.add_argument("--no-dt-check", action="store_true")
+    ap.add_argument("--emphasis", type=float, nargs=2, metavar=("F_HZ", "GAIN"), default=None,
+                    help="FitSpec.emphasis of the DFSM (default off)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", OptimizeWarning)
     t_start = time.perf_counter()
@@ -74,7 +76,8 @@ def main(argv=None) -> dict:
     # --- DFSM from the HF runs at x_init (the MF evaluator keeps them as its x_init evaluation)
     mf_ev = ControllerEvaluator(cases, cache=InMemoryCache())
     t0 = time.perf_counter()
-    model, info = fit_dfsm_at(mf_ev, X_INIT, fit={"margin": 0.01})
+    fit = {"margin": 0.01} if args.emphasis is None else {"margin": 0.01, "emphasis": list(args.emphasis)}
+    model, info = fit_dfsm_at(mf_ev, X_INIT, fit=fit)
     build_s = time.perf_counter() - t0
     mf_ev = mf_ev.replace(model=model, keep_counts=True)
     init = info["result"].metrics
