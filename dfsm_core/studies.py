@@ -36,6 +36,12 @@ Specification (YAML; every section but ``variables`` optional, defaults shown)::
       weibull: {k: 2.0, mean: 10.0}
       seed_aggregate: mean      # mean | max over the seeds of a mean wind
     hf: {backend: reference, plant: {column_spacing: 51.75}}
+                                # reference (built-in stand-in plant) | openfast | external:
+                                #   backend: openfast, deck: IEA15.fst   # required: template deck
+                                #     executable: openfast, time_limit_s: 7200, version: null
+                                #   backend: external, deck: null, version: recorded
+                                # (openfast/external: no plant parameters, no plant variables,
+                                # no kind ccd: the deck is the plant)
     controller: {template: null, low: fast}   # DISCON.IN path (default: shared data)
     dfsm:                       # for fidelity low / multi
       model: null               # path of a .dfsm.npz, or
@@ -612,6 +618,7 @@ class StudySpec:
     load_cases: LoadCaseSpec
     hf_backend: str = "reference"
     plant: dict = field(default_factory=dict)
+    hf_options: dict = field(default_factory=dict)
     template: Path | None = None
     controller_dt: float | None = None
     low_controller: str = "fast"
@@ -679,10 +686,22 @@ class StudySpec:
         constraints = tuple(ConstraintSpec.parse(c, f"constraints[{i}]") for i, c in enumerate(raw_con))
         load_cases = LoadCaseSpec.parse(d.get("load_cases"), "load_cases")
         # hf, controller
-        hf = _mapping(d.get("hf"), "hf", ("backend", "plant"))
+        hf = _mapping(d.get("hf"), "hf", ("backend", "plant", "deck", "executable", "time_limit_s", "version"))
         backend = _str(hf.get("backend", "reference"), "hf.backend", HF_BACKENDS)
         plant_raw = _mapping(hf.get("plant"), "hf.plant", PLANT_VARIABLE_NAMES)
         plant = {k: _num(v, f"hf.plant.{k}", positive=k == "column_spacing") for k, v in plant_raw.items()}
+        hf_options = _hf_options(hf, backend, base)
+        if backend != "reference":
+            if plant:
+                raise _err("hf.plant", f"plant parameters apply to the reference plant only; with backend "
+                                       f"{backend!r} the OpenFAST deck is the plant")
+            if kind == "ccd":
+                raise _err("hf.backend", f"a ccd study needs backend 'reference' (its plant designs are parameters "
+                                         f"of the reference plant); got {backend!r}")
+            for i, v in enumerate(variables):
+                if v.name in PLANT_VARIABLE_NAMES:
+                    raise _err(f"variables[{i}].name", f"plant variable {v.name!r} needs hf.backend 'reference' "
+                                                       f"(the OpenFAST deck is the plant); got {backend!r}")
         ctl = _mapping(d.get("controller"), "controller", ("template", "dt", "low"))
         template = _path(ctl.get("template"), "controller.template", base)
         if template is not None and not template.is_file():
@@ -706,6 +725,7 @@ class StudySpec:
             raise _err("ccd", "only allowed with kind 'ccd'")
         return cls(name=name, kind=kind, fidelity=fidelity, variables=variables, objectives=objectives,
                    constraints=constraints, load_cases=load_cases, hf_backend=backend, plant=plant,
+                   hf_options=hf_options,
                    template=template, controller_dt=cdt, low_controller=low, dfsm=dfsm, optimizer=optimizer,
                    ccd=ccd, base_dir=base)
 
@@ -725,7 +745,7 @@ class StudySpec:
                            "waves": {"hs": lc.hs, "tp": lc.tp, "gamma": lc.gamma},
                            "weibull": {"k": lc.weibull_k, "mean": lc.weibull_mean},
                            "seed_aggregate": lc.seed_aggregate},
-            "hf": {"backend": self.hf_backend, "plant": dict(self.plant)},
+            "hf": {"backend": self.hf_backend, "plant": dict(self.plant), **dict(self.hf_options)},
             "controller": {"template": None if self.template is None else str(self.template),
                            "dt": self.controller_dt, "low": self.low_controller},
             "dfsm": ({"model": str(self.dfsm.model)} if self.dfsm.model is not None
@@ -754,6 +774,45 @@ class StudySpec:
     def x0(self) -> dict[str, float]:
         """Initial point."""
         return {v.name: v.x0 for v in self.variables}
+
+
+_HF_OPTION_BACKENDS = {"deck": ("openfast", "external"), "executable": ("openfast",),
+                       "time_limit_s": ("openfast",), "version": ("openfast", "external")}
+
+
+def _hf_options(hf: Mapping, backend: str, base: Path | None) -> dict:
+    """The validated options of the HF backend (``hf.deck``, ``hf.executable``...), JSON-ready."""
+    out: dict[str, Any] = {}
+    for k, backends in _HF_OPTION_BACKENDS.items():
+        if hf.get(k) is not None and backend not in backends:
+            raise _err(f"hf.{k}", f"only with backend {' or '.join(repr(b) for b in backends)}; "
+                                  f"this study's backend is {backend!r}")
+    deck = _path(hf.get("deck"), "hf.deck", base)
+    if deck is None and backend == "openfast":
+        raise _err("hf.deck", "required with backend 'openfast': the path of the OpenFAST template deck (.fst) "
+                              "the case decks are written from")
+    if deck is not None:
+        if not deck.is_file():
+            raise _err("hf.deck", f"file {str(deck)!r} not found")
+        if deck.suffix.lower() != ".fst":
+            raise _err("hf.deck", f"must be an OpenFAST input file (.fst); got {deck.name!r}")
+        from .plants.openfast_runner import deck_fingerprint
+
+        try:
+            deck_fingerprint(deck)
+        except DFSMError as exc:
+            raise _err("hf.deck", str(exc)) from None
+        out["deck"] = str(deck.resolve())
+    if hf.get("executable") is not None:
+        out["executable"] = _str(hf["executable"], "hf.executable")
+    if hf.get("time_limit_s") is not None:
+        out["time_limit_s"] = _num(hf["time_limit_s"], "hf.time_limit_s", positive=True)
+    if hf.get("version") is not None:
+        v = _str(hf["version"], "hf.version")
+        if len(v) > 24 or not all(ch.isalnum() or ch in "._-" for ch in v):
+            raise _err("hf.version", f"must be 1-24 letters, digits, '.', '_' or '-'; got {v!r}")
+        out["version"] = v
+    return out
 
 
 def _build_dict(b: DFSMBuildSpec | None, update: bool = False) -> dict | None:
@@ -976,7 +1035,8 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
 def _evaluator(spec: StudySpec, plant: Mapping[str, float], cache: EvaluationCache | None) -> ControllerEvaluator:
     return ControllerEvaluator(spec.load_cases.to_set(), template=spec.template, plant=dict(plant),
                                dt=spec.controller_dt, cache=cache, seed_aggregate=spec.load_cases.seed_aggregate,
-                               low_controller=spec.low_controller, hf_backend=spec.hf_backend)
+                               low_controller=spec.low_controller, hf_backend=spec.hf_backend,
+                               hf_options=spec.hf_options)
 
 
 def _nominal_plant(spec: StudySpec) -> dict[str, float]:

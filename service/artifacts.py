@@ -3,6 +3,7 @@
 Layout under the root (``DFSM_ARTIFACT_DIR``)::
 
     datasets/ab/abcdef...0123.outb     uploaded runs: <kind>/<sha256[:2]>/<sha256><ext>
+    hf_outputs/..., hf_requests/...    OpenFAST outputs of HF evaluations, HF request bundles
     .staging/tmpXXXX/                  uploads in progress (same file system: moves are atomic)
 
 The database stores paths *relative to the root*, so the folder can be moved or mounted
@@ -117,6 +118,42 @@ class ArtifactStore:
             return True
         src.unlink(missing_ok=True)
         return True
+
+    def store_file(self, src: str | os.PathLike, kind: str, *, sha256: str | None = None,
+                   move: bool = False) -> tuple[str, bool]:
+        """Store the content of ``src`` under its hash: ``(relative path, created)``.
+
+        ``src`` is copied into staging first (or moved there with ``move=True``, e.g. a
+        staged upload); its extension (``.outb``, ``.zip``...) is kept.
+        """
+        import hashlib
+
+        src = Path(src)
+        ext = "".join(src.suffixes[-1:]).lower()
+        self.ensure()
+        if move and self.root / self.STAGING in src.resolve().parents:
+            staged = src
+        else:
+            fd, tmp = tempfile.mkstemp(prefix="put-", suffix=ext, dir=self.root / self.STAGING)
+            os.close(fd)
+            staged = Path(tmp)
+            if move:
+                shutil.move(str(src), staged)
+            else:
+                shutil.copyfile(src, staged)
+        if sha256 is None:
+            h = hashlib.sha256()
+            with open(staged, "rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(chunk)
+            sha256 = h.hexdigest()
+        rel = self.content_name(kind, sha256, ext)
+        try:
+            created = self.put(staged, rel)
+        finally:
+            if staged != src:
+                staged.unlink(missing_ok=True)
+        return rel, created
 
     def remove(self, relpath: str) -> None:
         """Delete a stored file (missing is fine) and its now-empty shard folder."""

@@ -11,6 +11,7 @@ Registered into the ``dfsm`` app by :func:`register` (called by :mod:`service.cl
     dfsm serve [--host H] [--port P]                the API (uvicorn); refuses an old schema
     dfsm worker [--queues control,lofi,hifi]        a Celery worker (needs REDIS_URL)
     dfsm run STUDY.yaml [--json]                    run a whole study here, print the optimum
+    dfsm hf list | pull ID | push ID FILES...       HF requests over HTTP (:mod:`service.cli_hf`)
 
 The database is the one of the settings (``DFSM_DATABASE_URL`` / ``DATABASE_URL`` or the
 embedded SQLite default) unless ``--url`` is given. Keys go to stdout alone on their line
@@ -388,6 +389,11 @@ def run(
                           "hf_rows": len(rows), "hf_rows_cached": cached, "optimum": opt,
                           **({"pareto": [p for p in front["points"] if p["on_front"]]} if front else {})},
                          default=lambda v: None))
+    if status == "awaiting_hf" and prog.get("hf_requests"):
+        ids = ", ".join(str(i) for i in prog["hf_requests"])
+        _fail(f"study {study_id} waits for the results of HF request(s) {ids} (hf backend "
+              f"{spec.hf_backend!r}): serve this database with `dfsm serve`, answer them with "
+              f"`dfsm hf pull ID` / `dfsm hf push ID FILES...`; the study then resumes in the server")
     if status != "done" or not (opt or front):
         _fail(f"study {study_id} {status}: {error or prog.get('message') or 'no optimum'}")
     if as_json:
@@ -447,3 +453,6 @@ def register(app: typer.Typer) -> None:
     app.command("serve")(serve)
     app.command("worker")(worker)
     app.command("run")(run)
+    from .cli_hf import hf_app
+
+    app.add_typer(hf_app, name="hf")

@@ -5,6 +5,10 @@ the body is parsed as it arrives: every file part is written to its own file in 
 folder while its SHA-256 and size are computed, and the request is refused as soon as the
 file bytes exceed the limit (or at once when ``Content-Length`` already says so), without
 reading the rest. Text fields are kept in memory, capped at :data:`MAX_FIELD_BYTES` each.
+
+Every upload route (datasets, HF request results) parses with :func:`parse_upload`, checks
+the parts with :meth:`ParsedUpload.check_parts` and names the client's files, never the
+staging paths, in its messages (:meth:`ParsedUpload.redact`).
 """
 from __future__ import annotations
 
@@ -89,6 +93,33 @@ class StagedFile:
 class ParsedUpload:
     files: list[StagedFile] = field(default_factory=list)
     fields: dict[str, list[str]] = field(default_factory=dict)
+
+    def check_parts(self, file_field: str = "files", text_fields: tuple[str, ...] = ()) -> list[StagedFile]:
+        """The file parts, after checking the form: files only in ``file_field``, at least one,
+        no text field but ``text_fields``.
+
+        Raises
+        ------
+        UploadError
+            (422) naming the offending field.
+        """
+        unknown = sorted(set(self.fields) - set(text_fields))
+        if unknown:
+            names = [f"{file_field!r} (files)"] + [repr(t) for t in text_fields]
+            expected = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+            raise UploadError(f"unknown form field {unknown[0]!r}; expected {expected}")
+        wrong = [f.field_name for f in self.files if f.field_name != file_field]
+        if wrong:
+            raise UploadError(f"file part in field {wrong[0]!r}; send the files in the field {file_field!r}")
+        if not self.files:
+            raise UploadError(f"no file uploaded: send one or more files in the multipart field {file_field!r}")
+        return list(self.files)
+
+    def redact(self, message: str) -> str:
+        """``message`` with every staging path replaced by the client's file name."""
+        for f in self.files:
+            message = message.replace(str(f.path), f.filename)
+        return message
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")

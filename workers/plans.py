@@ -12,11 +12,17 @@ team's HF cache), runs one (:meth:`Plan.run_hf_case`) and combines the rows of a
 the :class:`~dfsm_core.optimize.EvalResult` the optimizer sees (:meth:`Plan.aggregate`).
 
 - :class:`ControllerPlan` (a :class:`~dfsm_core.optimize.evaluators.ControllerEvaluator`):
-  one row per load case of the set; the row's metrics are the per-case metrics (``del``,
-  ``gen_speed_std``, ``overspeed_ratio``, ``power_mean``, ``ptfm_pitch_max``) and the
-  aggregation is the evaluator's (Weibull-weighted ``del_t`` etc., see
-  :mod:`dfsm_core.optimize.evaluators`). The key of a row does not include the case's
-  weight, so two studies whose load-case sets share a case share its row.
+  one row per load case of the set; a row is run by the evaluator's
+  :meth:`~dfsm_core.optimize.evaluators.ControllerEvaluator.evaluate_case` (reference plant
+  or OpenFAST), or, for the ``external`` backend, published as an HF request
+  (:meth:`ControllerPlan.write_hf_request`) and scored from the uploaded output
+  (:meth:`ControllerPlan.score_upload`). The row's metrics are the per-case metrics
+  (``del``, ``gen_speed_std``, ``overspeed_ratio``, ``power_mean``, ``ptfm_pitch_max``) and
+  the aggregation is the evaluator's own
+  :meth:`~dfsm_core.optimize.evaluators.ControllerEvaluator.aggregate` (Weibull-weighted
+  ``del_t`` etc.): the library and the service share one formula. The key of a row does
+  not include the case's weight, so two studies whose load-case sets share a case share its
+  row.
 - :class:`GenericPlan` (any :class:`~dfsm_core.optimize.Evaluator`): one row per point,
   holding the point's metrics.
 """
@@ -29,8 +35,6 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Optional, Sequence
-
-import numpy as np
 
 from dfsm_core.optimize import (
     EvalResult,
@@ -71,12 +75,14 @@ class HFRow:
 
 @dataclass
 class CaseOutcome:
-    """Result of one HF row: metrics, or a failure reason; optionally the run's time series."""
+    """Result of one HF row: metrics, or a failure reason; optionally the run's time series
+    and the files it left (``files``: role -> path, kept as artifacts by the caller)."""
 
     metrics: Optional[dict[str, float]]
     reason: Optional[str] = None
     series: Any = None  # dfsm_core.timeseries.TimeSeries
     detail: dict = field(default_factory=dict)
+    files: dict = field(default_factory=dict)
 
     @property
     def failed(self) -> bool:
@@ -127,7 +133,11 @@ class Plan:
         """The HF rows of ``point`` (of the study's load cases, or of ``load_cases``)."""
         raise NotImplementedError
 
-    def run_hf_case(self, point: Mapping[str, float], load_case: Any) -> CaseOutcome:  # pragma: no cover
+    #: True when HF rows are answered by uploads (HF requests), not run by ``hifi`` tasks.
+    hf_deferred: bool = False
+
+    def run_hf_case(self, point: Mapping[str, float], load_case: Any,
+                    workdir: Optional[str] = None) -> CaseOutcome:  # pragma: no cover
         raise NotImplementedError
 
     def aggregate(self, point: Mapping[str, float], rows: Sequence[CaseOutcome]) -> EvalResult:  # pragma: no cover
@@ -161,7 +171,7 @@ class GenericPlan(Plan):
         return [HFRow(cache_key(self.plant, p, case, self.backend, self.backend_version), p, case,
                       self.backend, self.backend_version)]
 
-    def run_hf_case(self, point: Mapping[str, float], load_case: Any) -> CaseOutcome:
+    def run_hf_case(self, point: Mapping[str, float], load_case: Any, workdir: Optional[str] = None) -> CaseOutcome:
         r = EvalResult.coerce(self.evaluator.evaluate([dict(point)], "high")[0])
         reason = r.failure_reason(self.problem.metric_names)
         return CaseOutcome(metrics=dict(r.metrics), reason=reason, detail={"cases": list(r.cases)})
@@ -174,7 +184,10 @@ class GenericPlan(Plan):
 
 
 # ----------------------------------------------------------------------------- controller
-_CASE_METRICS = ("del", "gen_speed_std", "overspeed_ratio", "power_mean", "ptfm_pitch_max")
+def _case_metric_names() -> tuple[str, ...]:
+    from dfsm_core.optimize.evaluators import CASE_METRIC_NAMES
+
+    return CASE_METRIC_NAMES
 
 
 class ControllerPlan(Plan):
@@ -183,8 +196,7 @@ class ControllerPlan(Plan):
     def __init__(self, evaluator: Any, **kw: Any) -> None:
         super().__init__(**kw)
         self.evaluator = evaluator
-        self._single: dict[str, Any] = {}
-        self._lock = threading.Lock()
+        self.hf_deferred = bool(getattr(evaluator, "hf_deferred", False))
 
     # ------------------------------------------------------------------ LF
     def evaluate_lf(self, points: list[dict]) -> list[EvalResult]:
@@ -202,7 +214,7 @@ class ControllerPlan(Plan):
     def _case_definition(self, case_dict: Mapping[str, Any]) -> dict:
         ev = self.evaluator
         return {"case": dict(case_dict), "controller_dt": float(ev.dt), "wohler_m": float(ev.wohler_m),
-                "del_signal": "twr_bs_my", "case_metrics": list(_CASE_METRICS), "metrics_version": 1}
+                "del_signal": "twr_bs_my", "case_metrics": list(_case_metric_names()), "metrics_version": 1}
 
     def hf_rows(self, point: Mapping[str, float], load_cases: Any = None) -> list[HFRow]:
         """The rows of ``point``: one per load case of the study (or of ``load_cases``)."""
@@ -217,73 +229,49 @@ class ControllerPlan(Plan):
             rows.append(HFRow(key, p, cd, ev.hf_backend, ev.backend_version))
         return rows
 
-    def _single_case_evaluator(self, case_dict: Mapping[str, Any]):
-        from dfsm_core.loadcases import LoadCase, LoadCaseSet
-        from dfsm_core.optimize.cache import InMemoryCache
+    @staticmethod
+    def _outcome(ce: Any) -> CaseOutcome:
+        why = ce.failure()
+        if why is not None:
+            return CaseOutcome(metrics=None, reason=why, series=ce.series, detail=dict(ce.detail),
+                               files=dict(ce.files))
+        return CaseOutcome(metrics={k: float(v) for k, v in ce.metrics.items()}, series=ce.series,
+                           detail=dict(ce.detail), files=dict(ce.files))
 
-        k = canonical_json(case_dict)
-        with self._lock:
-            ev = self._single.get(k)
-            if ev is None:
-                case = LoadCase.from_dict(case_dict)
-                ev = self.evaluator.replace(load_cases=LoadCaseSet((case,), (1.0,)), cache=InMemoryCache())
-                if len(self._single) >= 64:
-                    self._single.pop(next(iter(self._single)))
-                self._single[k] = ev
-            return ev
+    def run_hf_case(self, point: Mapping[str, float], load_case: Any, workdir: Optional[str] = None) -> CaseOutcome:
+        """One row: the evaluator's ``evaluate_case`` (files of an OpenFAST run go below ``workdir``)."""
+        from dfsm_core.loadcases import LoadCase
 
-    def run_hf_case(self, point: Mapping[str, float], load_case: Any) -> CaseOutcome:
-        ev = self._single_case_evaluator(load_case)
-        result, series = ev.simulate_runs(dict(point), "high", store=False)
-        detail = dict(result.cases[0]) if result.cases else {}
-        if result.failed:
-            return CaseOutcome(metrics=None, reason=result.reason or "simulation failed", detail=detail)
-        metrics = {m: float(detail[m]) for m in _CASE_METRICS}
-        return CaseOutcome(metrics=metrics, series=series[0] if series else None, detail=detail)
+        if self.hf_deferred:
+            raise RuntimeError("the external backend's rows are answered by uploads (HF requests), never run")
+        lc = load_case if isinstance(load_case, LoadCase) else LoadCase.from_dict(load_case)
+        return self._outcome(self.evaluator.evaluate_case(dict(point), lc, workdir=workdir))
+
+    def score_upload(self, point: Mapping[str, float], load_case: Any, series: Any,
+                     files: Optional[Mapping[str, str]] = None) -> CaseOutcome:
+        """One row from a run made elsewhere (an uploaded OpenFAST output): the evaluator's ``score_run``."""
+        from dfsm_core.loadcases import LoadCase
+
+        lc = load_case if isinstance(load_case, LoadCase) else LoadCase.from_dict(load_case)
+        return self._outcome(self.evaluator.score_run(series, lc, dict(point), files=files))
+
+    def write_hf_request(self, point: Mapping[str, float], load_cases: Sequence[Any], content_keys: Sequence[str],
+                         out_dir: str, request_id: str):
+        """The request bundle (``.zip``) of the rows of ``point`` at ``load_cases`` (external backend)."""
+        from dfsm_core.loadcases import LoadCase
+
+        lcs = [c if isinstance(c, LoadCase) else LoadCase.from_dict(c) for c in load_cases]
+        return self.evaluator.hf_request_bundle(dict(point), lcs, out_dir, content_keys=list(content_keys),
+                                                request_id=request_id)
 
     # ------------------------------------------------------------------ aggregation
     def aggregate(self, point: Mapping[str, float], rows: Sequence[CaseOutcome]) -> EvalResult:
-        """The evaluator's aggregates over the load-case set (see dfsm_core.optimize.evaluators)."""
-        from dfsm_core.metrics import aep as _aep
-        from dfsm_core.optimize.evaluators import METRIC_NAMES
+        """The evaluator's aggregates over the load-case set (``ControllerEvaluator.aggregate``)."""
+        from dfsm_core.optimize.evaluators import CaseEvaluation
 
-        ev = self.evaluator
-        cases = list(ev.load_cases)
-        if len(rows) != len(cases):
-            raise ValueError(f"aggregate: {len(rows)} row(s) for {len(cases)} load case(s)")
-        details = []
-        first_fail, n_fail = None, 0
-        for c, r, w in zip(cases, rows, ev.load_cases.weights):
-            label = f"w{c.mean_wind:g}_s{c.seed}"
-            d = {"case": label, "mean_wind": c.mean_wind, "seed": c.seed, "weight": float(w)}
-            if r.failed:
-                n_fail += 1
-                first_fail = first_fail or f"load case {label}: {r.reason}"
-                d.update({"failed": True, "reason": r.reason})
-            else:
-                d.update({"failed": False, **{m: float(r.metrics[m]) for m in _CASE_METRICS}})
-            details.append(d)
-        if first_fail is not None:
-            more = f" ({n_fail} of {len(cases)} cases failed)" if n_fail > 1 else ""
-            return EvalResult(metrics={m: math.nan for m in METRIC_NAMES}, cases=details, reason=first_fail + more)
-        per = {m: np.array([float(r.metrics[m]) for r in rows]) for m in _CASE_METRICS}
-        winds = np.array([c.mean_wind for c in cases])
-        weights = np.asarray(ev.load_cases.weights, dtype=float)
-        uw = np.unique(winds)
-        p = np.array([weights[winds == w].sum() for w in uw])
-        agg = np.mean if ev.seed_aggregate == "mean" else np.max
-        by_w = {k: np.array([agg(per[k][winds == w]) for w in uw]) for k in ("del", "gen_speed_std")}
-        power_w = np.array([np.mean(per["power_mean"][winds == w]) for w in uw])
-        norm = p.sum() if ev.normalize_weights and p.sum() > 0 else 1.0
-        metrics = {
-            "del_t": float(by_w["del"] @ p / norm),
-            "gen_speed_std": float(by_w["gen_speed_std"] @ p / norm),
-            "overspeed_ratio": float(np.max(per["overspeed_ratio"])),
-            "power_mean": float(power_w @ p / norm),
-            "aep": float(_aep(power_w, p, unit="MWh")) if p.sum() <= 1 + 1e-9 else math.nan,
-            "ptfm_pitch_max": float(np.max(per["ptfm_pitch_max"])),
-        }
-        return EvalResult(metrics=metrics, cases=details)
+        cases = [CaseEvaluation(metrics=None if r.failed else dict(r.metrics or {}), reason=r.reason)
+                 for r in rows]
+        return self.evaluator.aggregate(cases)
 
 
 # ----------------------------------------------------------------------------- building

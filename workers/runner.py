@@ -12,7 +12,9 @@ Study statuses
 ``running``      held by one worker: a control step (``claimed_by = control@<worker>``) or
                  the LF work of the pending request (``lofi:<seq>`` reserved by the control
                  step, ``lofi:<seq>@<worker>`` once taken), with a heartbeat
-``awaiting_hf``  waiting for the HF evaluation rows of the pending request
+``awaiting_hf``  waiting for the HF evaluation rows of the pending request (run by
+                 ``hifi`` tasks, or, for the ``external`` backend, answered by the upload of
+                 an HF request: see *HF requests*)
 ``done`` / ``failed`` / ``cancelled``
 
 One control step (:func:`advance`)
@@ -36,6 +38,18 @@ Phases of the envelope: ``dfsm`` (fidelity ``low``/``multi`` without a model fil
 training runs are HF rows at the build point, then a ``lofi`` fit task stores the model
 artifact and a ``dfsm_models`` row), ``optimize`` (the driver), ``done``.
 
+HF requests (``external`` backend)
+----------------------------------
+A plan whose HF rows are answered by uploads (``plan.hf_deferred``) sends no ``hifi`` task:
+the control step that waits on rows publishes, in its own transaction, one HF request per
+design point for the rows no open request of the team covers yet (an ``hf_requests`` row,
+its bundle ``.zip`` stored as an artifact, its manifest), lists their ids in
+``progress.hf_requests`` and leaves the study ``awaiting_hf``. A repeated step (sweeper,
+resume) finds the rows covered and publishes nothing. The upload route
+(:mod:`service.hf_requests`) validates the files, writes the rows and advances the studies
+whose rows are then all finished (:func:`studies_ready`); the step that consumes them marks
+the study's answered requests ``done``.
+
 Crash recovery
 --------------
 A killed worker loses at most the step it ran: nothing of a step is stored until its commit.
@@ -46,6 +60,7 @@ advances studies that sat idle (a lost message or callback).
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import math
@@ -63,7 +78,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db import repository as repo
-from service.db.models import EvalFidelity, EvalState, Evaluation, Study, StudyStatus
+from service.db.models import EvalFidelity, EvalState, Evaluation, HFRequest, HFRequestStatus, Study, StudyStatus
 from service.db.session import session_scope
 from service.db.types import utcnow
 
@@ -73,7 +88,7 @@ from .drivers import Driver, driver_from_state
 from .plans import CaseOutcome, Plan, PlanBuildError, PlanCache
 
 __all__ = ["Context", "advance", "run_lofi", "run_hifi", "sweep", "on_chord_error", "worker_id",
-           "ENVELOPE_FORMAT", "new_envelope", "progress_of"]
+           "ENVELOPE_FORMAT", "new_envelope", "progress_of", "studies_ready", "open_hf_requests"]
 
 logger = logging.getLogger(__name__)
 
@@ -84,6 +99,7 @@ TERMINAL = repo.TERMINAL_STUDY_STATUSES
 _EV_DONE, _EV_FAILED, _EV_PENDING, _EV_RUNNING = (EvalState.DONE.value, EvalState.FAILED.value,
                                                   EvalState.PENDING.value, EvalState.RUNNING.value)
 _LOFI_KINDS = ("lf", "lf_subproblem", "fit", "ccd")
+_EXTERNAL = "external"  # the HF backend whose rows are answered by uploads
 _MAX_LOOPS = 10_000
 
 #: Hooks for tests (fault injection): ``name -> callable(stage, **info)``, called at the stages
@@ -341,6 +357,8 @@ def _step(ctx: Context, study_id: int, token: str, snap: _Snapshot, redispatch: 
                     if not all(rows[i].state in (_EV_DONE, _EV_FAILED) for i in flat):
                         return _wait_hf(ctx, s, study_id, token, snap, env, changed, driver, plan, rows, flat,
                                         new_rows, redispatch, out)
+                    if plan.hf_deferred:
+                        _close_hf_requests(s, study_id, flat)
                     if kind == "dfsm_rows":
                         bad = [rows[i] for i in flat if rows[i].state == _EV_FAILED]
                         if bad:
@@ -458,10 +476,22 @@ def _wait_hf(ctx: Context, s: Session, study_id: int, token: str, snap: _Snapsho
     states = [rows[i].state for i in flat]
     progress = {**snap.progress, "phase": "dfsm_training" if pend["kind"] == "dfsm_rows" else "hf",
                 "hf_rows": flat, "waiting_on": {st: states.count(st) for st in sorted(set(states))}}
+    published: list[int] = []
+    if plan.hf_deferred:
+        published = _publish_hf_requests(ctx, s, study_id, snap.team_id, plan, pend, rows)
+        progress["hf_requests"] = sorted(r.id for r in open_hf_requests(s, snap.team_id, flat))
+    else:
+        progress.pop("hf_requests", None)
     _persist(ctx, s, study_id, snap, env, changed, driver, plan, progress)
     send = [i for i in dict.fromkeys(flat) if rows[i].state == _EV_PENDING and (redispatch or i in new_rows)]
+    if plan.hf_deferred:
+        send = []  # answered by uploads, never run here
     if not _release(s, study_id, token, AWAITING):
         return "claim lost"
+    if plan.hf_deferred:
+        out.recheck = (study_id, list(flat))  # rows answered between our read and our release
+        return (f"awaiting {len(flat)} HF row(s) from uploads; published HF request(s) {published}" if published
+                else f"awaiting {len(flat)} HF row(s) from uploads of HF request(s) {progress['hf_requests']}")
     if send:
         out.hifi_fanout(study_id, send)
     else:
@@ -469,6 +499,75 @@ def _wait_hf(ctx: Context, s: Session, study_id: int, token: str, snap: _Snapsho
         # and our release found the study running and could not wake it; look again after the commit
         out.recheck = (study_id, list(flat))
     return f"awaiting {len(flat)} HF row(s), sent {len(send)}"
+
+
+def open_hf_requests(s: Session, team_id: int, evaluation_ids: Iterable[int]) -> list[HFRequest]:
+    """The team's pending HF requests that hold any of ``evaluation_ids``."""
+    ids = {int(i) for i in evaluation_ids}
+    reqs = s.scalars(select(HFRequest).join(Study, Study.id == HFRequest.study_id)
+                     .where(Study.team_id == team_id, HFRequest.status == HFRequestStatus.PENDING.value)
+                     .order_by(HFRequest.id)).all()
+    return [r for r in reqs if ids & {int(i) for i in (r.evaluation_ids or [])}]
+
+
+def _publish_hf_requests(ctx: Context, s: Session, study_id: int, team_id: int, plan: Plan, pend: Mapping,
+                         rows: Mapping[int, Evaluation]) -> list[int]:
+    """One HF request per design point of ``pend`` for its pending rows no open request holds."""
+    covered = {int(i) for r in open_hf_requests(s, team_id, [i for g in pend["rows"] for i in g])
+               for i in r.evaluation_ids}
+    created = []
+    for point, group in zip(pend["points"], pend["rows"]):
+        ids = [i for i in dict.fromkeys(group) if rows[i].state == _EV_PENDING and i not in covered]
+        if not ids:
+            continue
+        req = repo.create_hf_request(s, study_id, ids)
+        with tempfile.TemporaryDirectory(prefix="hf-request-") as tmp:
+            try:
+                bundle = plan.write_hf_request(point, [rows[i].load_case for i in ids],
+                                               [rows[i].content_key for i in ids], tmp, request_id=str(req.id))
+            except ValueError as exc:  # the point cannot be tuned, the deck cannot be rewritten: its rows fail
+                s.delete(req)
+                s.flush()
+                for i in ids:
+                    repo.put_evaluation_result(s, i, _EV_FAILED, reason=f"HF request not published: {exc}")
+                logger.warning("study %s: no HF request for %s: %s", study_id, point, exc)
+                covered.update(ids)
+                continue
+            from dfsm_core.plants.external import read_manifest
+
+            manifest = read_manifest(bundle)
+            rel, _ = ctx.artifacts.store_file(bundle, "hf_requests")
+        repo.attach_hf_bundle(s, req.id, rel, manifest)
+        covered.update(ids)
+        created.append(req.id)
+        logger.info("study %s: published HF request %s (%d case(s))", study_id, req.id, len(ids))
+    return created
+
+
+def _close_hf_requests(s: Session, study_id: int, consumed: Iterable[int]) -> None:
+    """Mark the study's answered (``uploaded``) requests whose rows it now consumes ``done``."""
+    ids = {int(i) for i in consumed}
+    for r in s.scalars(select(HFRequest).where(HFRequest.study_id == study_id,
+                                               HFRequest.status == HFRequestStatus.UPLOADED.value)):
+        if {int(i) for i in r.evaluation_ids} <= ids:
+            repo.set_hf_request_status(s, r.id, HFRequestStatus.DONE.value,
+                                       expected=[HFRequestStatus.UPLOADED.value])
+
+
+def studies_ready(s: Session, team_id: int, evaluation_ids: Iterable[int], *,
+                  exclude: Optional[int] = None) -> list[int]:
+    """Ids of the team's studies waiting (``awaiting_hf``) on any of ``evaluation_ids`` whose
+    rows are now all finished: the ones to advance after those rows were written."""
+    ids = {int(i) for i in evaluation_ids}
+    targets = []
+    for st in s.scalars(select(Study).where(Study.team_id == team_id, Study.status == AWAITING)).all():
+        waits = (st.progress or {}).get("hf_rows") or []
+        if st.id == exclude or not ids & {int(i) for i in waits}:
+            continue
+        rows = _rows_by_id(s, waits)
+        if all(r.state in (_EV_DONE, _EV_FAILED) for r in rows.values()):
+            targets.append(st.id)
+    return targets
 
 
 def _finish(ctx: Context, s: Session, study_id: int, token: str, snap: _Snapshot, env: dict, driver: Driver,
@@ -734,6 +833,8 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
             outcome = "finished already"
             team_id = row.team_id
             claimed = None
+        elif row.backend == _EXTERNAL:
+            return "skipped: the row is answered by the upload of an HF request"
         else:
             try:
                 st = repo.get_study(s, study_id)
@@ -754,19 +855,27 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
                             f"evaluation {evaluation_id}"):
                 _fault("hifi", evaluation_id=evaluation_id, study_id=study_id)
                 plan = ctx.plans.get(spec, None)
-                try:
-                    result = plan.run_hf_case(point, load_case)
-                except Exception as exc:  # noqa: BLE001 - a simulation error fails this row alone
-                    if type(exc).__name__ in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
-                        result = CaseOutcome.fail(f"time limit exceeded ({ctx.config.hf_time_limit_s:g} s)")
-                    else:
-                        logger.warning("evaluation %s failed", evaluation_id, exc_info=True)
-                        result = CaseOutcome.fail(f"{type(exc).__name__}: {exc}")
-                artifacts = None
-                if result.series is not None and ctx.artifacts is not None:
-                    from .series_store import store_series
+                with contextlib.ExitStack() as stack:
+                    workdir = (stack.enter_context(ctx.artifacts.staging()) if ctx.artifacts is not None
+                               else stack.enter_context(tempfile.TemporaryDirectory(prefix="dfsm-hf-")))
+                    try:
+                        result = plan.run_hf_case(point, load_case, workdir=str(workdir))
+                    except Exception as exc:  # noqa: BLE001 - a simulation error fails this row alone
+                        if type(exc).__name__ in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
+                            result = CaseOutcome.fail(f"time limit exceeded ({ctx.config.hf_time_limit_s:g} s)")
+                        else:
+                            logger.warning("evaluation %s failed", evaluation_id, exc_info=True)
+                            result = CaseOutcome.fail(f"{type(exc).__name__}: {exc}")
+                    artifacts = None
+                    if ctx.artifacts is not None and (result.series is not None or result.files):
+                        from .series_store import store_series
 
-                    artifacts = {"timeseries": store_series(ctx.artifacts, result.series)}
+                        artifacts = {}
+                        if result.series is not None:
+                            artifacts["timeseries"] = store_series(ctx.artifacts, result.series)
+                        for role, path in result.files.items():  # e.g. the OpenFAST output and log
+                            if os.path.isfile(path):
+                                artifacts[role] = ctx.artifacts.store_file(path, "hf_outputs")[0]
         except SQLAlchemyError:
             raise  # the row stays running; its heartbeat stops and the sweeper puts it back
         except Exception as exc:
@@ -791,16 +900,8 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
 def _notify(ctx: Context, evaluation_id: int, team_id: int, study_id: int, in_chord: bool) -> None:
     """Advance the studies waiting on this row whose rows are all finished (the chord's own study
     is advanced by the chord callback)."""
-    targets = []
     with session_scope(ctx.sessions) as s:
-        waiting = s.scalars(select(Study).where(Study.team_id == team_id, Study.status == AWAITING)).all()
-        for st in waiting:
-            ids = (st.progress or {}).get("hf_rows") or []
-            if evaluation_id not in ids or (in_chord and st.id == study_id):
-                continue
-            rows = _rows_by_id(s, ids)
-            if all(r.state in (_EV_DONE, _EV_FAILED) for r in rows.values()):
-                targets.append(st.id)
+        targets = studies_ready(s, team_id, [evaluation_id], exclude=study_id if in_chord else None)
     for t in targets:
         ctx.dispatcher.advance(t)
 

@@ -16,13 +16,24 @@ every point the evaluator
 Fidelities
 ----------
 ``"high"``
-    :class:`~dfsm_core.plants.reference.ReferencePlant` (the nonlinear OpenFAST stand-in,
-    backend ``"reference"``) with the real compiled ROSCO
-    (:class:`~dfsm_core.control.rosco.RoscoController`, one batch of ``n_cases`` library
-    copies per point, stacked). Results are cached by content (:func:`cache_key` of the plant
-    definition, the controller parameters and template, the load-case set with the metric
-    definition, and the backend name and version) in an injectable
-    :class:`~dfsm_core.optimize.cache.EvaluationCache`, so a repeated point costs nothing.
+    The HF backend ``hf_backend`` (:data:`HF_BACKENDS`):
+
+    - ``"reference"`` (default): :class:`~dfsm_core.plants.reference.ReferencePlant` (the
+      nonlinear OpenFAST stand-in) with the real compiled ROSCO
+      (:class:`~dfsm_core.control.rosco.RoscoController`, one batch of ``n_cases`` library
+      copies per point, stacked);
+    - ``"openfast"``: the ``openfast`` executable on a case deck written from the template
+      deck ``hf_options["deck"]`` per point and load case
+      (:class:`~dfsm_core.plants.hf_backends.OpenFASTBackend`), one run per case;
+    - ``"external"``: nothing runs here. The cases of a point are published as a request
+      bundle (:meth:`ControllerEvaluator.hf_request_bundle`) and the uploaded OpenFAST
+      outputs are scored with :meth:`ControllerEvaluator.score_run`; :meth:`evaluate` at
+      high fidelity refuses (the service runs such studies, waiting for the uploads).
+
+    Results are cached by content (:func:`cache_key` of the plant definition, the controller
+    parameters and template, the load-case set with the metric definition, and the backend
+    name and version) in an injectable :class:`~dfsm_core.optimize.cache.EvaluationCache`,
+    so a repeated point costs nothing.
 ``"low"``
     :class:`~dfsm_core.simulate.DFSMPlant` of a fitted DFSM with the vectorized
     :class:`~dfsm_core.control.fast.FastRosco` (one controller object for all points and
@@ -58,6 +69,14 @@ bin ``w`` (sum of the case weights of that mean wind, :func:`~dfsm_core.loadcase
 A failed simulation (``SimResult.failed``), a tuning error or a simulator exception makes
 the point's aggregates NaN with a ``reason``; the batch never raises for it.
 
+Per load case and aggregation are public and are the only place of these formulas:
+:meth:`ControllerEvaluator.evaluate_case` (one point at one load case, high fidelity, any
+immediate backend) and :meth:`ControllerEvaluator.score_run` (the metrics of a run made
+elsewhere, e.g. an uploaded OpenFAST output) give a :class:`CaseEvaluation`;
+:meth:`ControllerEvaluator.aggregate` turns one per load case of the set into the
+:class:`~dfsm_core.optimize.problem.EvalResult` of the point. The batched :meth:`evaluate`
+uses the same two (the service evaluates HF points case by case and aggregates stored rows).
+
 Batching
 --------
 Points are grouped by plant definition; each group is one simulation of ``n_points *
@@ -89,6 +108,7 @@ import math
 import os
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -122,6 +142,8 @@ __all__ = [
     "METRIC_NAMES",
     "CASE_METRIC_NAMES",
     "HF_BACKENDS",
+    "HF_OPTIONS",
+    "CaseEvaluation",
     "DEFAULT_CONTROLLER_POINT",
     "default_discon_path",
     "solve_subproblem_batched",
@@ -142,7 +164,17 @@ METRIC_NAMES: tuple[str, ...] = ("del_t", "gen_speed_std", "overspeed_ratio", "p
 #: Metrics of every entry of ``EvalResult.cases``.
 CASE_METRIC_NAMES: tuple[str, ...] = ("del", "gen_speed_std", "overspeed_ratio", "power_mean", "ptfm_pitch_max")
 #: High-fidelity backends available.
-HF_BACKENDS: tuple[str, ...] = ("reference",)
+HF_BACKENDS: tuple[str, ...] = ("reference", "openfast", "external")
+#: Options (``hf_options``) each HF backend takes: ``deck`` the OpenFAST template deck
+#: (``.fst``; required by ``openfast``, optional for ``external``: the request bundles then
+#: hold case decks), ``executable`` and ``time_limit_s`` of the OpenFAST runs, ``version``
+#: a label of the results (part of the content keys; default for ``openfast``: the version
+#: the executable reports, for ``external``: ``"recorded"``).
+HF_OPTIONS: dict[str, tuple[str, ...]] = {
+    "reference": (),
+    "openfast": ("deck", "executable", "time_limit_s", "version"),
+    "external": ("deck", "version"),
+}
 #: Controller values used for controller variables a point does not hold (the paper's x_init).
 DEFAULT_CONTROLLER_POINT: dict[str, float] = {"omega_pc": 0.18, "zeta_pc": 2.2, "Fl_Kp": -4.9, "ptfm_freq": 0.2}
 
@@ -153,6 +185,51 @@ _LF_MEMO_SIZE = 4096
 
 class EvaluatorError(DFSMError):
     """An evaluator is misconfigured or got a malformed point; the message names the field."""
+
+
+@dataclasses.dataclass
+class CaseEvaluation:
+    """One design point at one load case (high fidelity): its per-case metrics, or why it failed.
+
+    Attributes
+    ----------
+    metrics : dict of str to float or None
+        :data:`CASE_METRIC_NAMES` (``del`` [N m], ``gen_speed_std`` [rad/s],
+        ``overspeed_ratio`` [-], ``power_mean`` [W], ``ptfm_pitch_max`` [deg]); None when
+        the run failed before metrics could be computed.
+    reason : str or None
+        Why the case failed (None: it did not).
+    series : TimeSeries or None
+        The whole run (canonical SI signals), when kept.
+    detail : dict
+        JSON-ready facts added to the case's entry of ``EvalResult.cases`` (e.g.
+        ``failed_at`` [s]).
+    files : dict of str to str
+        Files the run left, by role (``"output"``: the OpenFAST output, ``"log"``), for the
+        caller to keep before the run's folder goes.
+    """
+
+    metrics: dict[str, float] | None
+    reason: str | None = None
+    series: TimeSeries | None = None
+    detail: dict = dataclasses.field(default_factory=dict)
+    files: dict[str, str] = dataclasses.field(default_factory=dict)
+
+    def failure(self) -> str | None:
+        """The reason of failure: ``reason``, else a missing or non-finite metric, else None."""
+        if self.reason is not None:
+            return self.reason
+        if self.metrics is None:
+            return "no metrics"
+        for k in CASE_METRIC_NAMES:
+            v = self.metrics.get(k)
+            if v is None or not math.isfinite(float(v)):
+                return f"metric {k!r} is not finite"
+        return None
+
+    @property
+    def failed(self) -> bool:
+        return self.failure() is not None
 
 
 def default_discon_path() -> Path:
@@ -427,8 +504,13 @@ class ControllerEvaluator:
         Divide the weighted metrics by the covered Weibull mass (see the module docstring).
     low_controller : {"fast", "rosco"}
         Controller of the low fidelity: vectorized FastRosco (default) or the compiled ROSCO.
-    hf_backend : {"reference"}
-        High-fidelity simulator.
+    hf_backend : {"reference", "openfast", "external"}
+        High-fidelity simulator (see *Fidelities* in the module docstring).
+    hf_options : dict, optional
+        Options of the HF backend (:data:`HF_OPTIONS`): ``deck`` (OpenFAST template deck,
+        required by ``openfast``), ``executable`` (default ``$DFSM_OPENFAST`` or ``openfast``
+        on PATH), ``time_limit_s`` (per run, default 7200 s), ``version`` (label of the
+        results, part of the content keys).
     min_ptfm_freq : float
         Floor of ``ptfm_freq`` [rad/s] applied at both fidelities: the floating-feedback
         low-pass needs a positive corner frequency (FastRosco refuses 0); at 1e-3 rad/s the
@@ -463,6 +545,7 @@ class ControllerEvaluator:
                  cache: EvaluationCache | None = None, cache_failures: bool = False,
                  seed_aggregate: str = "mean", normalize_weights: bool = True,
                  low_controller: str = "fast", hf_backend: str = "reference",
+                 hf_options: Mapping[str, Any] | None = None,
                  min_ptfm_freq: float = 1e-3, wohler_m: float = 4.0, quiet: bool = True,
                  workdir: str | Path | None = None) -> None:
         if not isinstance(load_cases, LoadCaseSet):
@@ -526,6 +609,14 @@ class ControllerEvaluator:
         if hf_backend not in HF_BACKENDS:
             raise EvaluatorError(f"hf_backend must be one of {HF_BACKENDS}; got {hf_backend!r}")
         self.hf_backend = hf_backend
+        self.hf_options = self._check_hf_options(hf_backend, dict(hf_options or {}))
+        if hf_backend != "reference" and self.plant:
+            raise EvaluatorError(f"plant: plant parameters {sorted(self.plant)} apply to the reference plant only; "
+                                 f"with hf_backend {hf_backend!r} the OpenFAST deck is the plant")
+        self._backend_obj: Any = None
+        self._backend_version: str | None = None
+        self._single: dict[str, ControllerEvaluator] = {}
+        self._single_lock = threading.Lock()
         self.min_ptfm_freq = float(min_ptfm_freq)
         self.wohler_m = float(wohler_m)
         self.quiet = bool(quiet)
@@ -556,8 +647,8 @@ class ControllerEvaluator:
                     rotor=self.rotor, dt=self.dt, cache=self.cache, cache_failures=self.cache_failures,
                     seed_aggregate=self.seed_aggregate, normalize_weights=self.normalize_weights,
                     low_controller=self.low_controller, hf_backend=self.hf_backend,
-                    min_ptfm_freq=self.min_ptfm_freq, wohler_m=self.wohler_m, quiet=self.quiet,
-                    workdir=self.workdir)
+                    hf_options=self.hf_options, min_ptfm_freq=self.min_ptfm_freq, wohler_m=self.wohler_m,
+                    quiet=self.quiet, workdir=self.workdir)
         unknown = set(changes) - set(args)
         if unknown:
             raise EvaluatorError(f"replace: unknown argument {sorted(unknown)[0]!r}")
@@ -566,6 +657,8 @@ class ControllerEvaluator:
         if args["load_cases"] is self.load_cases and new.dt == self.dt:
             new._inputs = self._inputs
         new._member_ok = self._member_ok
+        if args["hf_backend"] == self.hf_backend and args["hf_options"] == self.hf_options:
+            new._backend_obj, new._backend_version = self._backend_obj, self._backend_version
         if keep_counts:
             new.n_simulated = dict(self.n_simulated)
             new.n_requested = dict(self.n_requested)
@@ -632,8 +725,84 @@ class ControllerEvaluator:
 
     @property
     def backend_version(self) -> str:
-        """Version string of the high-fidelity backend (library, ROSCO, controller step)."""
-        return f"dfsm_core-{_LIB_VERSION}+rosco-{_rosco_version()}+dt-{self.dt:g}"
+        """Version string of the high-fidelity backend (part of every HF content key).
+
+        ``reference``: library, ROSCO and controller step; ``openfast``: the executable's
+        version (or ``hf_options["version"]``), the deck fingerprint and ROSCO; ``external``:
+        ``hf_options["version"]`` (default ``"recorded"``) and the deck fingerprint, if any.
+        """
+        if self.hf_backend == "reference":
+            return f"dfsm_core-{_LIB_VERSION}+rosco-{_rosco_version()}+dt-{self.dt:g}"
+        if self._backend_version is None:
+            if self.hf_backend == "openfast":
+                self._backend_version = f"{self._hf_backend().version}+rosco-{_rosco_version()}"
+            else:
+                self._backend_version = self._hf_backend().version
+        return self._backend_version
+
+    # ------------------------------------------------------------------ HF backends
+    @staticmethod
+    def _check_hf_options(backend: str, opts: dict) -> dict:
+        allowed = HF_OPTIONS[backend]
+        for k in opts:
+            if k not in allowed:
+                raise EvaluatorError(f"hf_options: unknown option {k!r} for hf_backend {backend!r}; "
+                                     f"expected one of {list(allowed)}")
+        out: dict[str, Any] = {}
+        if "deck" in opts and opts["deck"] is not None:
+            deck = Path(opts["deck"]).expanduser()
+            if not deck.is_file():
+                raise EvaluatorError(f"hf_options['deck']: OpenFAST deck {str(deck)!r} not found")
+            out["deck"] = str(deck)
+        elif backend == "openfast":
+            raise EvaluatorError("hf_options['deck']: hf_backend 'openfast' needs the OpenFAST template deck (.fst)")
+        if opts.get("executable") is not None:
+            out["executable"] = str(opts["executable"])
+        if opts.get("time_limit_s") is not None:
+            t = float(opts["time_limit_s"])
+            if not (math.isfinite(t) and t > 0):
+                raise EvaluatorError(f"hf_options['time_limit_s'] must be a positive number of seconds; got {t!r}")
+            out["time_limit_s"] = t
+        if opts.get("version") is not None:
+            v = str(opts["version"])
+            if not v or len(v) > 24 or not all(ch.isalnum() or ch in "._-" for ch in v):
+                raise EvaluatorError(f"hf_options['version'] must be 1-24 letters, digits, '.', '_' or '-'; got {v!r}")
+            out["version"] = v
+        return out
+
+    def _hf_backend(self):
+        """The :mod:`dfsm_core.plants.hf_backends` object of an ``openfast``/``external`` evaluator."""
+        if self._backend_obj is None:
+            from ..plants import hf_backends
+
+            o = self.hf_options
+            if self.hf_backend == "openfast":
+                from ..plants.openfast_runner import deck_fingerprint
+
+                version = o.get("version")
+                if version is not None:
+                    version = f"{version}+deck-{deck_fingerprint(o['deck'])[:12]}"
+                self._backend_obj = hf_backends.OpenFASTBackend(
+                    o["deck"], executable=o.get("executable"), time_limit_s=o.get("time_limit_s", 7200.0),
+                    discon_template=self.template, version=version, signals=None)
+            elif self.hf_backend == "external":
+                self._backend_obj = hf_backends.ExternalBackend(o.get("deck"), version=o.get("version", "recorded"),
+                                                                discon_template=self.template)
+            else:  # pragma: no cover - the reference plant runs in this module
+                raise EvaluatorError("the reference backend runs in the evaluator itself")
+        return self._backend_obj
+
+    @property
+    def hf_deferred(self) -> bool:
+        """True when HF results arrive later as uploads (``external``), not from a simulation here."""
+        return self.hf_backend == "external"
+
+    def hf_design(self, point: Mapping[str, float]) -> dict[str, float]:
+        """The controller design the HF backends are given for ``point``: every controller
+        variable (defaults filled in, the ``ptfm_freq`` floor applied), as in the simulations."""
+        xc, _ = self.split_point(point)
+        xe = self._effective_xc(xc)
+        return {k: float(xe[k]) for k in CONTROLLER_VARIABLE_NAMES}
 
     def _metric_definition(self) -> dict:
         return {"cases": self.load_cases.to_dict(), "controller_dt": self.dt, "seed_aggregate": self.seed_aggregate,
@@ -793,6 +962,8 @@ class ControllerEvaluator:
     def _run(self, points: list[dict], fidelity: str, keep_series: bool
              ) -> tuple[list[EvalResult], list[list[TimeSeries]]]:
         """Simulate ``points`` (distinct) at ``fidelity``; group by plant definition."""
+        if fidelity == "high" and self.hf_backend != "reference":
+            return self._run_backend(points, keep_series)
         results: list[EvalResult | None] = [None] * len(points)
         series: list[list[TimeSeries]] = [[] for _ in points]
         groups: dict[str, list[int]] = {}
@@ -836,6 +1007,24 @@ class ControllerEvaluator:
                                  "per_point_s": wall / len(live)})
             log.info("%s fidelity: %d point(s) x %d case(s) in %.2f s", fidelity, len(live), nc, wall)
         return results, series  # type: ignore[return-value]
+
+    def _run_backend(self, points: list[dict], keep_series: bool) -> tuple[list[EvalResult], list[list[TimeSeries]]]:
+        """High fidelity through an OpenFAST backend: every point x case one run, then aggregated."""
+        if self.hf_backend == "external":
+            raise EvaluatorError("hf_backend 'external': high-fidelity results arrive as uploaded OpenFAST outputs; "
+                                 "run the study with the service (dfsm serve, POST /v1/studies), which publishes "
+                                 "HF requests and waits for their uploads")
+        results, series = [], []
+        for p in points:
+            t0 = time.perf_counter()
+            cases = [self.evaluate_case(p, c) for c in self.load_cases]
+            results.append(self.aggregate(cases))
+            series.append([c.series for c in cases if c.series is not None and not c.failed] if keep_series else [])
+            wall = time.perf_counter() - t0
+            self.n_simulated["high"] += 1
+            self.timings.append({"fidelity": "high", "points": 1, "cases": len(cases), "wall_s": wall,
+                                 "per_point_s": wall})
+        return results, series
 
     def _simulate_group(self, plant: dict, discons: list[DisconFile], fidelity: str,
                         keep_series: bool) -> SimResult:
@@ -909,50 +1098,89 @@ class ControllerEvaluator:
     def _case_label(self, c: LoadCase) -> str:
         return f"w{c.mean_wind:g}_s{c.seed}"
 
+    def _case_values(self, time_s: np.ndarray, mz: np.ndarray, gs: np.ndarray, power: np.ndarray,
+                     pitch: np.ndarray, transient: float, dt: float, rated: float) -> CaseEvaluation:
+        """Per-case metrics of one run after its transient (the one formula of every fidelity)."""
+        keep = time_s >= time_s[0] + transient - 1e-9
+        gk = gs[keep]
+        vals = {"del": float(damage_equivalent_load(mz[keep], dt, m=self.wohler_m)),
+                "gen_speed_std": float(np.std(gk)),
+                "overspeed_ratio": float(np.max(gk) / rated),
+                "power_mean": float(np.mean(power[keep])),
+                "ptfm_pitch_max": float(np.degrees(np.max(pitch[keep])))}
+        bad = [k for k, v in vals.items() if not math.isfinite(v)]
+        return CaseEvaluation(vals, reason=f"metric {bad[0]!r} is not finite" if bad else None)
+
+    def _rated(self, plant: Mapping[str, float]) -> float:
+        return float(ReferencePlantParams(**plant).turbine.rated_gen_speed)
+
     def _metrics(self, sim: SimResult, rows: slice, plant: Mapping[str, float]) -> EvalResult:
-        cases = list(self.load_cases)
-        rated = float(ReferencePlantParams(**plant).turbine.rated_gen_speed)
-        idx = np.arange(sim.n)[rows]
-        details = []
-        per = {m: np.full(len(cases), np.nan) for m in CASE_METRIC_NAMES}
-        first_fail = None
-        n_fail = 0
-        for j, (i, c) in enumerate(zip(idx, cases)):
-            d = {"case": self._case_label(c), "mean_wind": c.mean_wind, "seed": c.seed,
-                 "weight": float(self.load_cases.weights[j])}
+        rated = self._rated(plant)
+        out = []
+        for i, c in zip(np.arange(sim.n)[rows], self.load_cases):
             if sim.failed[i]:
-                n_fail += 1
                 reason = sim.reasons[i] or "simulation failed"
-                d.update({"failed": True, "failed_at": _jsonable(sim.failed_at[i]), "reason": reason})
-                if first_fail is None:
-                    first_fail = f"load case {d['case']} failed at {sim.failed_at[i]:.2f} s: {reason}"
-                details.append(d)
+                out.append(CaseEvaluation(None, f"failed at {sim.failed_at[i]:.2f} s: {reason}",
+                                          detail={"failed_at": _jsonable(sim.failed_at[i])}))
                 continue
-            keep = sim.time >= sim.time[0] + c.transient - 1e-9
-            mz = sim.outputs["twr_bs_my"][i, keep]
-            gs = sim.outputs["gen_speed"][i, keep]
-            vals = {"del": float(damage_equivalent_load(mz, self.dt, m=self.wohler_m)),
-                    "gen_speed_std": float(np.std(gs)),
-                    "overspeed_ratio": float(np.max(gs) / rated),
-                    "power_mean": float(np.mean(sim.outputs["gen_power"][i, keep])),
-                    "ptfm_pitch_max": float(np.degrees(np.max(sim.outputs["ptfm_pitch"][i, keep])))}
-            bad = [k for k, v in vals.items() if not math.isfinite(v)]
-            if bad:
+            out.append(self._case_values(sim.time, sim.outputs["twr_bs_my"][i], sim.outputs["gen_speed"][i],
+                                         sim.outputs["gen_power"][i], sim.outputs["ptfm_pitch"][i], c.transient,
+                                         self.dt, rated))
+        return self.aggregate(out)
+
+    def aggregate(self, cases: Sequence[CaseEvaluation | Mapping[str, Any] | None]) -> EvalResult:
+        """The point's :class:`EvalResult` from one :class:`CaseEvaluation` per load case of the set.
+
+        Parameters
+        ----------
+        cases : sequence of CaseEvaluation
+            In the order of :attr:`load_cases`. A plain mapping is taken as the metrics of a
+            successful case; None as a failed one.
+
+        Returns
+        -------
+        EvalResult
+            The aggregates of the module docstring (*Metrics*), ``cases`` the per-case
+            detail; when any case failed, NaN aggregates and the reason of the first failed
+            case (``"load case w14_s14001: ..."``, with the count when several failed).
+
+        Raises
+        ------
+        EvaluatorError
+            Not one entry per load case.
+        """
+        lcs = list(self.load_cases)
+        if len(cases) != len(lcs):
+            raise EvaluatorError(f"aggregate: {len(cases)} case result(s) for {len(lcs)} load case(s)")
+        items = []
+        for r in cases:
+            if r is None:
+                r = CaseEvaluation(None, "no result")
+            elif not isinstance(r, CaseEvaluation):
+                r = CaseEvaluation({k: float(v) if v is not None else math.nan for k, v in dict(r).items()})
+            items.append(r)
+        details = []
+        first_fail, n_fail = None, 0
+        for c, r, w in zip(lcs, items, self.load_cases.weights):
+            label = self._case_label(c)
+            d = {"case": label, "mean_wind": c.mean_wind, "seed": c.seed, "weight": float(w)}
+            why = r.failure()
+            if why is not None:
                 n_fail += 1
-                reason = f"metric {bad[0]!r} is not finite"
-                d.update({"failed": True, "reason": reason})
-                first_fail = first_fail or f"load case {d['case']}: {reason}"
+                first_fail = first_fail or f"load case {label}: {why}"
+                d.update({"failed": True, **r.detail, "reason": why})
             else:
                 d["failed"] = False
-            for k, v in vals.items():
-                per[k][j] = v
-                d[k] = _jsonable(v)
+            for k in CASE_METRIC_NAMES:
+                if r.metrics is not None and k in r.metrics:
+                    d[k] = _jsonable(r.metrics[k])
             details.append(d)
         if first_fail is not None:
-            more = f" ({n_fail} of {len(cases)} cases failed)" if n_fail > 1 else ""
+            more = f" ({n_fail} of {len(lcs)} cases failed)" if n_fail > 1 else ""
             return EvalResult(metrics={m: float("nan") for m in METRIC_NAMES}, cases=details,
                               reason=first_fail + more)
-        winds = np.array([c.mean_wind for c in cases])
+        per = {m: np.array([float(r.metrics[m]) for r in items]) for m in CASE_METRIC_NAMES}
+        winds = np.array([c.mean_wind for c in lcs])
         weights = np.asarray(self.load_cases.weights, dtype=float)
         uw = np.unique(winds)
         p = np.array([weights[winds == w].sum() for w in uw])
@@ -969,6 +1197,150 @@ class ControllerEvaluator:
             "ptfm_pitch_max": float(np.max(per["ptfm_pitch_max"])),
         }
         return EvalResult(metrics=metrics, cases=details)
+
+    # ------------------------------------------------------------------ per load case
+    def score_run(self, series: TimeSeries, load_case: LoadCase, point: Mapping[str, float] | None = None, *,
+                  files: Mapping[str, str] | None = None) -> CaseEvaluation:
+        """Per-case metrics of a run made elsewhere (an OpenFAST output) for ``load_case``.
+
+        Parameters
+        ----------
+        series : TimeSeries
+            The whole run with ``twr_bs_my``, ``gen_speed``, ``gen_power`` and
+            ``ptfm_pitch`` (canonical SI signals, e.g. from :func:`dfsm_core.io.read_run`);
+            the metrics use its own time step and the case's transient.
+        load_case : LoadCase
+            The case the run answers.
+        point : dict, optional
+            The design point (its plant variables set the rated speed of the overspeed ratio).
+        files : dict, optional
+            Files of the run, passed through to :attr:`CaseEvaluation.files`.
+
+        Returns
+        -------
+        CaseEvaluation
+            Failed (with the reason) when a signal is missing or the run does not cover the
+            analysis part of the case.
+        """
+        if not isinstance(load_case, LoadCase):
+            raise EvaluatorError(f"load_case must be a LoadCase; got {type(load_case).__name__}")
+        plant = self.split_point(point)[1] if point is not None else dict(self.plant)
+        files = dict(files or {})
+        missing = [k for k in _RECORD if k not in series.data]
+        if missing:
+            return CaseEvaluation(None, f"the run has no signal {missing[0]!r}", series=series, files=files)
+        t = np.asarray(series.time, dtype=float)
+        if t.size < 2 or t[-1] < load_case.transient + series.dt:
+            return CaseEvaluation(None, f"the run ends at t = {t[-1]:g} s, before the case's transient of "
+                                        f"{load_case.transient:g} s is over", series=series, files=files)
+        ev = self._case_values(t, series["twr_bs_my"], series["gen_speed"], series["gen_power"],
+                               series["ptfm_pitch"], load_case.transient, float(series.dt), self._rated(plant))
+        ev.series, ev.files = series, files
+        series.meta.setdefault("nominal_wind", load_case.mean_wind)
+        series.meta.setdefault("seed", load_case.seed)
+        series.meta.setdefault("load_case", load_case.to_dict())
+        if point is not None:
+            series.meta.setdefault("point", dict(point))
+        series.meta.setdefault("fidelity", "high")
+        return ev
+
+    def _single_case(self, load_case: LoadCase) -> "ControllerEvaluator":
+        """A copy of this evaluator on ``load_case`` alone (weight 1), memoized."""
+        k = load_case.key()
+        with self._single_lock:
+            ev = self._single.get(k)
+            if ev is None:
+                ev = self.replace(load_cases=LoadCaseSet((load_case,), (1.0,)), cache=InMemoryCache())
+                if len(self._single) >= 64:
+                    self._single.pop(next(iter(self._single)))
+                self._single[k] = ev
+            return ev
+
+    def evaluate_case(self, point: Mapping[str, float], load_case: LoadCase, *,
+                      workdir: str | Path | None = None) -> CaseEvaluation:
+        """Simulate one design point at one load case at high fidelity; never raises for a failed run.
+
+        Parameters
+        ----------
+        point : dict
+            Design point (controller and, for the reference plant, plant variables).
+        load_case : LoadCase
+            Any load case (need not be one of :attr:`load_cases`).
+        workdir : str or Path, optional
+            Folder for the run's files (``openfast``: the case deck and the outputs, named
+            in :attr:`CaseEvaluation.files`); default a temporary folder, removed (the
+            files with it).
+
+        Returns
+        -------
+        CaseEvaluation
+            Metrics and the whole run's time series, or the reason of the failure
+            (controller tuning, unstable simulation, OpenFAST error or time limit).
+
+        Raises
+        ------
+        EvaluatorError
+            A malformed point, or ``hf_backend`` ``external`` (nothing runs here: see
+            :meth:`hf_request_bundle` and :meth:`score_run`).
+        """
+        if not isinstance(load_case, LoadCase):
+            raise EvaluatorError(f"load_case must be a LoadCase; got {type(load_case).__name__}")
+        xc, plant = self.split_point(point)
+        if self.hf_backend == "external":
+            raise EvaluatorError("hf_backend 'external': results arrive as uploaded OpenFAST outputs of a request "
+                                 "bundle (hf_request_bundle, score_run); nothing is simulated here")
+        if self.hf_backend == "reference":
+            ev = self._single_case(load_case)
+            results, series = ev._run([dict(point)], "high", keep_series=True)
+            r = results[0]
+            if r.failed:
+                if r.cases:
+                    case = r.cases[0]
+                    return CaseEvaluation(None, case.get("reason") or r.reason,
+                                          detail={k: case[k] for k in ("failed_at",) if k in case})
+                return CaseEvaluation(None, r.reason or "simulation failed")
+            case = r.cases[0]
+            return CaseEvaluation({m: float(case[m]) for m in CASE_METRIC_NAMES},
+                                  series=series[0][0] if series[0] else None)
+        # openfast
+        try:
+            tuned_discon(self.template, [self._effective_xc(xc)[k] for k in CONTROLLER_VARIABLE_NAMES], self.rotor,
+                         precision="full")
+        except Exception as exc:  # noqa: BLE001 - a bad point fails alone
+            return CaseEvaluation(None, f"controller tuning failed: {exc}")
+        with contextlib.ExitStack() as stack:
+            if workdir is None:
+                workdir = stack.enter_context(tempfile.TemporaryDirectory(prefix="dfsm_openfast_", dir=self.workdir))
+            try:
+                res = self._hf_backend().run_case(self.hf_design(point), load_case, workdir)
+            except Exception as exc:  # noqa: BLE001 - OpenFAST failed, timed out, wrote nothing readable
+                log.warning("openfast run of case %s failed", self._case_label(load_case), exc_info=True)
+                return CaseEvaluation(None, f"{type(exc).__name__}: {exc}")
+            files = {k: v for k, v in res.artifacts.items() if k in ("output", "log")}
+            res.series.meta.update({"backend": "openfast", "backend_version": self.backend_version})
+            return self.score_run(res.series, load_case, point, files=files)
+
+    def hf_request_bundle(self, point: Mapping[str, float], load_cases: Sequence[LoadCase], out_dir: str | Path, *,
+                          content_keys: Sequence[str] | None = None, request_id: str | None = None) -> Path:
+        """Write the request bundle (``.zip``) of ``point`` at ``load_cases`` for HF results run elsewhere.
+
+        The bundle (:func:`dfsm_core.plants.external.make_request_bundle`) holds the tuned
+        DISCON.IN of the point, per case the wind and wave inputs (and, with
+        ``hf_options["deck"]``, a case deck) and ``manifest.json`` naming the output file
+        expected per case and the channels it must hold; ``content_keys`` (one per case)
+        tie the uploads to the evaluations they answer.
+        """
+        from ..plants import external
+
+        if self.hf_backend != "external":
+            raise EvaluatorError(f"hf_request_bundle: only for hf_backend 'external' (this one is {self.hf_backend!r})")
+        _, plant = self.split_point(point)
+        if plant:
+            raise EvaluatorError(f"point: plant variables {sorted(plant)} cannot be requested from OpenFAST runs")
+        return external.make_request_bundle(
+            self.hf_design(point), list(load_cases), self.hf_options.get("deck"), out_dir=out_dir,
+            discon_template=self.template, backend_version=self.hf_options.get("version", "recorded"),
+            content_keys=content_keys, request_id=request_id)
 
     def _series(self, sim: SimResult, rows: slice, fidelity: str, point: Mapping[str, float]) -> list[TimeSeries]:
         out = []

@@ -21,9 +21,11 @@ Bundle (:func:`make_request_bundle`)::
 (``controller``, ``plant``), the backend name and version, the expected output channels
 (``signals``: canonical name, OpenFAST channel names, unit), the upload rule, and per case
 ``case_id``, ``content_key`` (the evaluation's cache key), ``load_case_key``, ``load_case``
-(its full description), ``expected_files`` (``<case_id>.outb`` or ``<case_id>.out``: the
-names OpenFAST itself writes when it runs ``<case_id>.fst``) and where its deck and inputs
-are in the bundle.
+(its full description), ``run_name`` (``U<mean wind>_S<wind seed>``, e.g. ``U14_S14001``:
+the run the case is, in the naming of the reference OpenFAST runs, whose wave seed is the
+wind seed + 500000), ``expected_files`` (``<case_id>.outb`` or ``<case_id>.out``: the names
+OpenFAST itself writes when it runs ``<case_id>.fst``) and where its deck and inputs are in
+the bundle.
 
 Upload (:func:`accept_upload`): every file must be named as a case expects, hold every
 expected channel, be a complete, finite, readable OpenFAST output covering the case's
@@ -67,6 +69,7 @@ __all__ = [
     "read_manifest",
     "expected_files",
     "accept_upload",
+    "run_name",
 ]
 
 #: Format tag of ``manifest.json``.
@@ -112,6 +115,13 @@ def _as_cases(load_cases) -> list[LoadCase]:
     if len(set(keys)) != len(keys):
         raise DFSMError("load_cases: the same load case is listed twice")
     return cases
+
+
+def run_name(load_case: LoadCase) -> str:
+    """``U<mean wind>_S<wind seed>`` (``U14_S14001``): the run a load case is, named as the
+    reference OpenFAST runs are (TurbSim seed ``seed``, wave seed ``wave_seed``)."""
+    wind = f"{load_case.mean_wind:g}".replace(".", "p")
+    return f"U{wind}_S{load_case.seed}"
 
 
 def _signal_entries(signals: Iterable[str] | None) -> list[dict]:
@@ -330,6 +340,7 @@ def make_request_bundle(design: Mapping[str, Any] | None, load_cases, template_d
         for c, k, cid, extra in zip(cases, keys, ids, case_entries):
             manifest["cases"].append({
                 "case_id": cid,
+                "run_name": run_name(c),
                 "content_key": k,
                 "load_case_key": c.key(),
                 "load_case": c.to_dict(),
@@ -344,8 +355,9 @@ def make_request_bundle(design: Mapping[str, Any] | None, load_cases, template_d
                                           dll=deck_info["dll_filename"], rosco=manifest["discon"]["rosco_version"])
         else:
             deck_text = _NO_DECK_TEXT
-        lines = [f"  {c['case_id']}: mean wind {c['load_case']['mean_wind']:g} m/s, seed {c['load_case']['seed']}, "
-                 f"duration {c['duration']:g} s -> upload {c['expected_files'][0]}" for c in manifest["cases"]]
+        lines = [f"  {c['case_id']}: run {c['run_name']} (mean wind {c['load_case']['mean_wind']:g} m/s, wind seed "
+                 f"{c['load_case']['seed']}, wave seed {c['load_case']['wave_seed']}), duration {c['duration']:g} s "
+                 f"-> upload {c['expected_files'][0]}" for c in manifest["cases"]]
         (stage / "README.txt").write_text(_README.format(
             request_id=request_id, n=len(cases), deck_text=deck_text, cases="\n".join(lines),
             channels=", ".join(f"{s['openfast'][0]} ({s['unit']})" for s in sig_entries)))

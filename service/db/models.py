@@ -17,7 +17,9 @@ Tables
                      ``UNIQUE(team_id, content_key)`` makes the HF cache team-shared and a
                      second insert a no-op; ``state`` pending/running/done/failed with claim,
                      heartbeat and attempts
-``hf_requests``      a published request for external HF results (evaluation ids, bundle)
+``hf_requests``      a published request for external HF results (evaluation ids, bundle,
+                     manifest; when answered, the accepted files); status pending ->
+                     uploaded (results stored) -> done (the study consumed them)
 ``pareto_points``    the Pareto front of a multi-objective study, ``UNIQUE(study_id, label)``
 
 Conventions
@@ -142,9 +144,9 @@ class EvalState(str, enum.Enum):
 
 
 class HFRequestStatus(str, enum.Enum):
-    PENDING = "pending"
-    UPLOADED = "uploaded"
-    DONE = "done"
+    PENDING = "pending"  # published, waiting for the upload of its OpenFAST outputs
+    UPLOADED = "uploaded"  # the upload was accepted: its evaluation rows are written
+    DONE = "done"  # the study's control step consumed the results
 
 
 def _one_of(column: str, values: type[enum.Enum], name: Optional[str] = None) -> CheckConstraint:
@@ -358,6 +360,11 @@ class HFRequest(Base):
     status: Mapped[str] = mapped_column(String(16), nullable=False, default=HFRequestStatus.PENDING.value)
     #: Downloadable deck bundle, relative to the artifact folder.
     bundle_path: Mapped[Optional[str]] = mapped_column(String(500))
+    #: The bundle's ``manifest.json`` (what to simulate, the file expected per case).
+    manifest: Mapped[Optional[dict[str, Any]]] = mapped_column(JSONValue())
+    #: The accepted files of the upload: name, case, evaluation, SHA-256, size, artifact path.
+    uploads: Mapped[Optional[list[Any]]] = mapped_column(JSONValue())
+    uploaded_at: Mapped[Optional[datetime]] = mapped_column(UTCDateTime())
     created_at: Mapped[datetime] = _created()
     updated_at: Mapped[datetime] = _updated()
 

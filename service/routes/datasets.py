@@ -69,14 +69,10 @@ def _fail(detail: str, code: int = status.HTTP_422_UNPROCESSABLE_CONTENT) -> HTT
 
 
 def _form(parsed: ParsedUpload) -> tuple[str, Optional[list[str]]]:
-    unknown = sorted(set(parsed.fields) - set(TEXT_FIELDS))
-    if unknown:
-        raise _fail(f"unknown form field {unknown[0]!r}; expected {FILE_FIELD!r} (files), 'name' and 'signals'")
-    wrong = [f.field_name for f in parsed.files if f.field_name != FILE_FIELD]
-    if wrong:
-        raise _fail(f"file part in field {wrong[0]!r}; send the files in the field {FILE_FIELD!r}")
-    if not parsed.files:
-        raise _fail(f"no file uploaded: send one or more files in the multipart field {FILE_FIELD!r}")
+    try:
+        parsed.check_parts(FILE_FIELD, TEXT_FIELDS)
+    except UploadError as exc:
+        raise _fail(exc.detail, exc.status_code) from None
     names = parsed.fields.get("name", [])
     if len(names) > 1:
         raise _fail("form field 'name' given more than once")

@@ -6,7 +6,7 @@ JSON has no NaN or infinity. Every float in these responses that is NaN or +/-in
 ``null``. A number is null for one of two reasons, told apart by the fields around it:
 
 - an evaluation whose simulation failed or whose metrics are not finite has ``state:
-  "failed"`` and a ``reason`` (``"load case w14_s1 failed at 93.05 s: generator speed ..."``),
+  "failed"`` and a ``reason`` (``"failed at 93.05 s: generator speed ..."``),
   and ``metrics: null``;
 - an optimizer quantity that is undefined (the trust-region ``ratio`` of a step whose HF
   evaluation failed, the ``radius`` of a single-fidelity study) is null by definition.
@@ -72,7 +72,8 @@ class StudyPublic(ORMModel):
     status: StudyStatusName
     error: Optional[str] = Field(None, description="Why the study failed.")
     attempts: int = Field(description="Times a control step was lost with its worker and retried.")
-    model_id: Optional[int] = Field(None, description="The DFSM the low fidelity uses (fitted by the study).")
+    model_id: Optional[int] = Field(None, description="The DFSM the low fidelity uses: the stored model the spec named "
+                                    "(`dfsm: {model_id: N}`) or the one the study fitted.")
     progress: dict[str, Any] = Field(description="phase, iteration, n_lf, n_hf, radius, best point so far, HF rows "
                                                  "waited on; the optimum once done.")
     spec: dict[str, Any] = Field(description="The normalized specification (defaults filled in).")

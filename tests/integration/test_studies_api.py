@@ -213,7 +213,9 @@ BAD = [
      "'power_mean', 'aep', 'ptfm_pitch_max']"),
     ({"variables": [{"name": "omega_pc", "lower": float("nan"), "upper": 0.3}]},
      "variables[0].lower: must be finite; got nan"),
-    ({"hf": {"backend": "ansys"}}, "hf.backend: must be one of ['reference']; got 'ansys'"),
+    ({"hf": {"backend": "ansys"}}, "hf.backend: must be one of ['reference', 'openfast', 'external']; got 'ansys'"),
+    ({"hf": {"backend": "openfast"}}, "hf.deck: required with backend 'openfast': the path of the OpenFAST template "
+                                      "deck (.fst) the case decks are written from"),
     ({"constraints": [{"name": "overspeed_ratio", "upper": float("inf")}]},
      "constraints[0].upper: must be finite; got inf"),
     ({"optimizer": {"trust_region": {"max_iter": 0}}},

@@ -174,3 +174,95 @@ def test_stats_report_timing(hf):
     s = hf.stats()
     assert s["high"]["simulated"] >= 1 and s["high"]["per_point_s"] > 0
     assert set(s) == {"low", "high", "training"}
+
+
+# ----------------------------------------------------------------------------- per load case
+def test_per_case_evaluation_and_aggregate_reproduce_the_batched_evaluation(template):
+    """evaluate_case + aggregate (what the service runs, row by row) equal evaluate (the library)."""
+    two = dlc16_set([12.0, 14.0], 1, 60.0, 0.05, transient=20.0)
+    ev = ControllerEvaluator(two, template=template)
+    pt = {**X0, "zeta_pc": 1.7}
+    batched = ev.evaluate([pt], "high")[0]
+    per_case = [ev.evaluate_case(pt, c) for c in two]
+    assert all(not c.failed and c.series is not None for c in per_case)
+    agg = ev.aggregate(per_case)
+    for k in METRIC_NAMES:  # one lock-step simulation of both cases vs one each: equal to round-off
+        assert agg.metrics[k] == pytest.approx(batched.metrics[k], rel=1e-9), k
+    assert [c["case"] for c in agg.cases] == ["w12_s12001", "w14_s14001"]
+    # stored rows come back as plain metric dicts: the same aggregates
+    assert ev.aggregate([dict(c.metrics) for c in per_case]).metrics == agg.metrics
+    bad = ev.evaluate_case({**X0, "omega_pc": 0.4}, two[1])
+    assert bad.failed and bad.reason.startswith("controller tuning failed: x_c[0] omega_pc = 0.4")
+    failed = ev.aggregate([per_case[0], bad])
+    assert failed.reason.startswith("load case w14_s14001: controller tuning failed")
+    assert math.isnan(failed.metrics["del_t"]) and failed.cases[1]["failed"] is True
+    with pytest.raises(EvaluatorError, match="aggregate: 1 case result"):
+        ev.aggregate(per_case[:1])
+
+
+@pytest.mark.shared_data
+def test_external_backend_scores_uploaded_runs_and_refuses_to_simulate(template, openfast_dir, tmp_path):
+    from dfsm_core.io import read_run
+    from dfsm_core.metrics import damage_equivalent_load
+    from dfsm_core.plants.external import read_manifest
+
+    lcs = dlc16_set([14.0], 1, 400.0, 0.05, transient=100.0, edges=[13.0, 15.0])
+    ev = ControllerEvaluator(lcs, template=template, hf_backend="external", hf_options={"version": "openfast-5.0.0"})
+    assert ev.hf_deferred and ev.backend_version == "openfast-5.0.0"
+    run = read_run(openfast_dir / "U14_S14001.outb")
+    ce = ev.score_run(run, lcs[0], X0)
+    kept = run.trim(100.0)
+    assert ce.metrics["del"] == pytest.approx(damage_equivalent_load(kept["twr_bs_my"], run.dt, m=4.0), rel=1e-12)
+    assert ce.metrics["overspeed_ratio"] == pytest.approx(kept["gen_speed"].max() / ev.rated_gen_speed, rel=1e-12)
+    assert run.meta["nominal_wind"] == 14.0 and run.meta["seed"] == 14001
+    assert ev.aggregate([ce]).metrics["del_t"] == pytest.approx(ce.metrics["del"], rel=1e-12)
+    short = ev.score_run(run.trim(0.0, 50.0), lcs[0])
+    assert short.failed and "before the case's transient" in short.reason
+    with pytest.raises(EvaluatorError, match="external"):
+        ev.evaluate([X0], "high")
+    with pytest.raises(EvaluatorError, match="external"):
+        ev.evaluate_case(X0, lcs[0])
+    bundle = ev.hf_request_bundle(X0, list(lcs), tmp_path, request_id="7")
+    m = read_manifest(bundle)
+    assert m["request_id"] == "7" and m["backend"]["version"] == "openfast-5.0.0"
+    assert m["design"]["controller"] == X0 and m["cases"][0]["run_name"] == "U14_S14001"
+
+
+def test_hf_options_are_checked(template, cases, tmp_path):
+    with pytest.raises(EvaluatorError, match=r"hf_options\['deck'\]: hf_backend 'openfast' needs"):
+        ControllerEvaluator(cases, template=template, hf_backend="openfast")
+    with pytest.raises(EvaluatorError, match=r"hf_options\['deck'\]: OpenFAST deck .* not found"):
+        ControllerEvaluator(cases, template=template, hf_backend="openfast", hf_options={"deck": tmp_path / "x.fst"})
+    with pytest.raises(EvaluatorError, match="unknown option 'executable' for hf_backend 'external'"):
+        ControllerEvaluator(cases, template=template, hf_backend="external", hf_options={"executable": "openfast"})
+    with pytest.raises(EvaluatorError, match="plant parameters"):
+        ControllerEvaluator(cases, template=template, hf_backend="external", plant={"column_spacing": 50.0})
+
+
+@pytest.mark.shared_data
+def test_openfast_backend_evaluates_points_in_the_library(template, shared_data, tmp_path, monkeypatch):
+    import shutil
+    from pathlib import Path
+
+    deck = shared_data / "openfast-deck" / "IEA-15-240-RWT-UMaineSemi" / "IEA-15-240-RWT-UMaineSemi.fst"
+    if not deck.is_file():
+        pytest.skip(f"OpenFAST deck not found at {deck}")
+    exe = tmp_path / "openfast"
+    shutil.copyfile(Path(__file__).resolve().parents[1] / "fixtures" / "fake_openfast.py", exe)
+    exe.chmod(0o755)
+    monkeypatch.setenv("FAKE_OPENFAST_MODE", "ok")
+    monkeypatch.setenv("FAKE_OPENFAST_MODEL", "simple")
+    lcs = dlc16_set([14.0], 1, 20.0, 0.05, transient=5.0, edges=[13.0, 15.0])
+    ev = ControllerEvaluator(lcs, template=template, hf_backend="openfast",
+                             hf_options={"deck": deck, "executable": exe, "time_limit_s": 60})
+    assert ev.backend_version.startswith("openfast-5.0.0-fake+deck-") and "+rosco-" in ev.backend_version
+    (r,) = ev.evaluate([X0], "high")
+    assert not r.failed, r.reason
+    assert r.metrics["del_t"] > 0 and ev.n_simulated["high"] == 1
+    res, runs = ev.simulate_runs(X1)
+    assert not res.failed and runs[0].time[-1] == pytest.approx(20.0) and runs[0].meta["nominal_wind"] == 14.0
+    ce = ev.evaluate_case(X0, lcs[0], workdir=tmp_path / "work")
+    assert Path(ce.files["output"]).is_file() and Path(ce.files["log"]).is_file()
+    monkeypatch.setenv("FAKE_OPENFAST_MODE", "fail")
+    failed = ev.evaluate_case(X1, lcs[0])
+    assert failed.failed and "OpenFAST exited with status 1" in failed.reason

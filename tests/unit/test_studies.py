@@ -68,7 +68,14 @@ def spec_with(**changes):
      r"^optimizer\.trust_region\.initial_radius: must be a positive finite number"),
     ({"optimizer": {"trust_region": {"radius": 1}}}, r"^optimizer\.trust_region\.radius: unknown field"),
     ({"optimizer": {"method": "BFGS"}}, r"^optimizer\.method: must be one of"),
-    ({"hf": {"backend": "openfast"}}, r"^hf\.backend: must be one of \['reference'\]"),
+    ({"hf": {"backend": "ansys"}}, r"^hf\.backend: must be one of \['reference', 'openfast', 'external'\]"),
+    ({"hf": {"backend": "openfast"}}, r"^hf\.deck: required with backend 'openfast'"),
+    ({"hf": {"backend": "openfast", "deck": "missing.fst"}}, r"^hf\.deck: file .*missing\.fst.* not found"),
+    ({"hf": {"backend": "reference", "executable": "openfast"}}, r"^hf\.executable: only with backend 'openfast'"),
+    ({"hf": {"backend": "external", "time_limit_s": 60}}, r"^hf\.time_limit_s: only with backend 'openfast'"),
+    ({"hf": {"backend": "external", "version": "a b"}}, r"^hf\.version: must be 1-24 letters"),
+    ({"hf": {"backend": "external", "plant": {"column_spacing": 50}}},
+     r"^hf\.plant: plant parameters apply to the reference plant only"),
     ({"dfsm": {"model": "missing.dfsm.npz"}}, r"^dfsm\.model: file .* not found"),
     ({"dfsm": {"build": {"fit": {"margins": 1}}}}, r"^dfsm\.build\.fit\.margins: unknown field"),
     ({"variables__1": {"name": "column_spacing", "lower": 40, "upper": 60, "x0": 50}},
@@ -93,6 +100,20 @@ def test_ccd_validation():
         StudySpec.from_dict({**BASE, "ccd": {}})
     with pytest.raises(StudySpecError, match=r"^objectives: a ccd study needs at least 2 objectives"):
         StudySpec.from_dict({**d, "objectives": ["del_t"]})
+    with pytest.raises(StudySpecError, match=r"^hf\.backend: a ccd study needs backend 'reference'"):
+        StudySpec.from_dict({**d, "hf": {"backend": "external"}})
+
+
+def test_external_backend_spec_round_trips():
+    d = spec_with(fidelity="high", hf={"backend": "external", "version": "openfast-5.0.0"})
+    spec = StudySpec.from_dict(d)
+    assert spec.hf_backend == "external" and spec.hf_options == {"version": "openfast-5.0.0"}
+    assert spec.to_dict()["hf"] == {"backend": "external", "plant": {}, "version": "openfast-5.0.0"}
+    assert StudySpec.from_dict(spec.to_dict()) == spec
+    with pytest.raises(StudySpecError, match=r"^variables\[1\]\.name: plant variable 'column_spacing' needs "
+                                             r"hf\.backend 'reference'"):
+        StudySpec.from_dict({**d, "variables": [d["variables"][0], {"name": "column_spacing", "lower": 40,
+                                                                    "upper": 60, "x0": 50}]})
 
 
 def test_defaults_and_round_trip():
