@@ -66,6 +66,7 @@ def make_celery(redis_url: str | None = None) -> Celery:
             "dfsm.hf_chord_error": {"queue": CONTROL},
             "dfsm.lofi": {"queue": LOFI},
             "dfsm.hifi": {"queue": HIFI},
+            "dfsm.fit_model": {"queue": LOFI},
         },
         broker_transport_options=transport,
         result_backend_transport_options=transport,
@@ -111,9 +112,11 @@ def _start_sweeper(sender=None, **kwargs) -> None:
 
         while not stop.wait(interval):
             try:
+                from .model_fits import sweep_models
                 from .runner import sweep
 
                 sweep(context())
+                sweep_models(context())
             except Exception:  # noqa: BLE001 - the next round retries
                 logger.exception("sweeper round failed")
 

@@ -11,6 +11,9 @@ step needs sent and hands it to a dispatcher *after* the database commit:
                                          then ``advance(study_id)`` once all of them ended
 ``hifi(evaluation_id, study_id)``        one HF task alone (re-sent work); it advances the
                                          studies waiting on the row itself
+``fit_model(model_id)``                  the fit of a DFSM model asked for over the API
+                                         (queue ``lofi``; :mod:`workers.model_fits`); not
+                                         part of the control loop, so not in the protocol
 =======================================  =================================================
 
 :class:`CeleryDispatcher` sends Celery messages (the fan-out is a chord whose callback is
@@ -84,6 +87,10 @@ class CeleryDispatcher:
     def hifi(self, evaluation_id: int, study_id: int) -> None:
         self.app.send_task("dfsm.hifi", args=(int(evaluation_id), int(study_id), False), queue=HIFI)
 
+    def fit_model(self, model_id: int) -> None:
+        """The fit job of a DFSM model (``POST /v1/models``; :mod:`workers.model_fits`)."""
+        self.app.send_task("dfsm.fit_model", args=(int(model_id),), queue=LOFI)
+
 
 class RecordingDispatcher:
     """Collects the calls instead of sending them (tests, and the runner's after-commit buffer)."""
@@ -102,6 +109,9 @@ class RecordingDispatcher:
 
     def hifi(self, evaluation_id: int, study_id: int) -> None:
         self.calls.append(("hifi", int(evaluation_id), int(study_id)))
+
+    def fit_model(self, model_id: int) -> None:
+        self.calls.append(("fit_model", int(model_id)))
 
     def replay(self, target: Dispatcher) -> None:
         """Send every collected call to ``target`` in order, then forget them."""

@@ -84,6 +84,12 @@ class InProcessExecutor:
     def hifi(self, evaluation_id: int, study_id: int) -> None:
         self._put(f"hifi({evaluation_id})", lambda: run_hifi(self.ctx, evaluation_id, study_id, False))
 
+    def fit_model(self, model_id: int) -> None:
+        """The fit job of a DFSM model (``POST /v1/models``; :mod:`workers.model_fits`)."""
+        from .model_fits import run_model_fit
+
+        self._put(f"fit_model({model_id})", lambda: run_model_fit(self.ctx, model_id))
+
     # ------------------------------------------------------------------ running
     def _run_one(self, label: str, fn: Callable[[], Any]) -> None:
         try:
@@ -145,6 +151,20 @@ class InProcessExecutor:
                 self.advance(sid, redispatch=True)
         except Exception:  # noqa: BLE001 - recovery is best effort; the sweeper retries
             logger.exception("in-process executor: recovery sweep failed")
+        self._recover_models()
+
+    def _recover_models(self) -> None:
+        """Sweep the model fits once and send every fit left queued (start-up of a process)."""
+        from .model_fits import queued_models, sweep_models
+
+        try:
+            swept = sweep_models(self.ctx)  # sends what it requeues or kicks
+            sent = set(swept["models_requeued"]) | set(swept["models_kicked"])
+            for mid in queued_models(self.ctx.sessions):
+                if mid not in sent:
+                    self.fit_model(mid)
+        except Exception:  # noqa: BLE001 - best effort, as above
+            logger.exception("in-process executor: model recovery failed")
 
     def start(self) -> "InProcessExecutor":
         """Run the queue in a background thread (for ``dfsm serve`` and the API)."""
@@ -178,6 +198,7 @@ class InProcessExecutor:
                         self._cv.notify_all()
             if time.monotonic() >= next_sweep:
                 self._run_one("sweep", lambda: sweep(self.ctx))
+                self._run_one("sweep models", lambda: _sweep_models(self.ctx))
                 next_sweep = time.monotonic() + interval
 
     def stop(self, timeout: float = 30.0) -> None:
@@ -189,3 +210,9 @@ class InProcessExecutor:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+
+
+def _sweep_models(ctx: Context) -> dict:
+    from .model_fits import sweep_models
+
+    return sweep_models(ctx)

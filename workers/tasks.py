@@ -8,6 +8,8 @@ task                   queue     body
 ``dfsm.hifi``          hifi      :func:`workers.runner.run_hifi` (one point at one load case)
 ``dfsm.hf_chord_error``  control  error callback of an HF fan-out: advances the study
 ``dfsm.sweep``         control   :func:`workers.runner.sweep` (also a timer in each worker)
+``dfsm.fit_model``     lofi      :func:`workers.model_fits.run_model_fit` (a DFSM model asked
+                                 for over the API, fitted on the team's datasets)
 =====================  ========  ===========================================================
 
 Every task takes ids, re-reads the database and is idempotent; none ever calls ``.get()``
@@ -105,6 +107,19 @@ def hf_chord_error(request: Any, exc: Any, traceback: Any, study_id: int) -> Non
 
 @app.task(name="dfsm.sweep", ignore_result=True, **_LF)
 def sweep_task() -> Optional[dict]:
+    from .model_fits import sweep_models
     from .runner import sweep
 
-    return sweep(context())
+    report = sweep(context())
+    sweep_models(context())
+    return report
+
+
+@app.task(name="dfsm.fit_model", acks_late=True, ignore_result=True, **_LF)
+def fit_model_task(model_id: int) -> str:
+    from .model_fits import run_model_fit
+
+    return run_model_fit(context(), int(model_id))
+
+
+__all__.append("fit_model_task")
