@@ -1,13 +1,37 @@
-"""Benchmark: submit and poll latency of the REST API with a study running.
+"""Benchmark: poll and submit latency of the REST API while a study is being computed.
 
-Starts a real server (`dfsm serve`, uvicorn) on a fresh SQLite database in a temporary
-folder with the in-process executor, creates a team and key, submits one multi-fidelity
-study that keeps the executor busy, then runs ``--clients`` concurrent HTTP clients on
-loopback: each polls ``GET /v1/studies/{id}`` (and its iterations) ``--polls`` times; then
-``--submits`` studies are submitted concurrently. All traffic goes to 127.0.0.1 and the loops
-are bounded. Last line: one JSON object with p50/p99 latencies.
+The service runs as in production, on this machine (every process is named in the output):
 
-    python -m benchmarks.api [--clients 50] [--polls 20] [--submits 50]
+- the API: uvicorn serving ``service.app:create_app`` with ``--api-workers`` processes
+  (default 2, one per core; with Redis set the app is stateless: no executor runs in it);
+- a fresh PostgreSQL database (created through ``--pg-admin-url``, migrated with ``dfsm db
+  upgrade``, dropped at the end) and Redis (``--redis-url``; every key under a private
+  prefix, deleted at the end);
+- one Celery worker (``dfsm worker`` on the control, lofi and hifi queues, ``--worker-concurrency``
+  pool processes at ``nice --worker-nice``: it is the background load) computing the
+  running study, the paper's multi-fidelity controller study (``examples/controller_mf.yaml``,
+  minutes of work: it is still running when the measurement ends, the output says so).
+
+The load: ``--clients`` concurrent clients (default 50) in this process, each with its own
+keep-alive HTTP/1.1 connection (a minimal client on asyncio streams: httpx spends about 2 ms
+of CPU per request, as much as the server, on the same two cores). Once the worker computes
+the study and every client made two warm-up requests:
+
+1. **polls and submits**: every client polls every ``--poll-interval`` seconds (default
+   0.25 s, from a random phase), alternately ``GET /v1/studies/{id}`` and
+   ``GET /v1/studies/{id}/iterations?after=<last index seen>``, ``--polls`` times, and at one
+   random slot in the middle submits a small study instead (``POST /v1/studies``). Latency
+   is measured from the *scheduled* send time (a late answer delays the next request and
+   that delay is counted: no coordinated omission). These are the headline figures.
+2. **submit burst**: ``--burst`` studies submitted at the same instant over separate connections.
+3. **closed loop**: every client sends ``--closed-polls`` study polls back to back (no
+   pause): the throughput ceiling; its latency is clients / throughput (Little's law).
+
+The load average (the machine is shared) and the CPU seconds each role used during phase 1
+are reported. Last line: one JSON object with ``poll_p50_ms``, ``poll_p99_ms``,
+``submit_p50_ms``, ``submit_p99_ms``, ``clients`` and the other figures.
+
+    python -m benchmarks.api [--clients 50] [--poll-interval 0.25] [--polls 40] [--api-workers 2]
 """
 from __future__ import annotations
 
@@ -15,18 +39,26 @@ import argparse
 import asyncio
 import json
 import os
+import random
+import secrets
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
+from typing import Any, Optional
 
 import httpx
 import numpy as np
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-STUDY = {
+STUDY_FILE = ROOT / "examples" / "controller_mf.yaml"
+#: What the clients submit: a small study (its work only queues behind the running one).
+SMALL_STUDY = {
     "name": "api-bench", "kind": "controller", "fidelity": "multi",
     "variables": [{"name": "omega_pc", "lower": 0.1, "upper": 0.3, "x0": 0.18},
                   {"name": "zeta_pc", "lower": 0.6, "upper": 3.0, "x0": 2.2}],
@@ -35,8 +67,178 @@ STUDY = {
     "dfsm": {"build": {"fit": {"transient": 30, "min_duration": 30}}},
     "optimizer": {"trust_region": {"max_iter": 2, "lf_maxiter": 4, "lf_fd_scheme": "forward"}},
 }
+ACTIVE = ("running", "awaiting_hf")
 
 
+# ----------------------------------------------------------------------------- the client
+class Connection:
+    """One keep-alive HTTP/1.1 connection; requests are sequential (like a polling client)."""
+
+    def __init__(self, host: str, port: int, headers: dict[str, str]):
+        self.host, self.port = host, port
+        self._head = f"Host: {host}:{port}\r\n" + "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+        self._reader: Optional[asyncio.StreamReader] = None
+        self._writer: Optional[asyncio.StreamWriter] = None
+
+    async def open(self) -> "Connection":
+        self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
+        return self
+
+    async def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            try:
+                await self._writer.wait_closed()
+            except OSError:
+                pass
+
+    async def request(self, method: str, path: str, body: Any = None) -> tuple[int, Any]:
+        """Send one request, read the whole answer; ``(status, decoded JSON body)``.
+
+        A connection the server closed while idle (keep-alive timeout) is opened again and
+        the request sent once more, as HTTP clients do.
+        """
+        data = b"" if body is None else json.dumps(body).encode()
+        head = f"{method} {path} HTTP/1.1\r\n{self._head}"
+        if body is not None:
+            head += f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n"
+        message = head.encode() + b"\r\n" + data
+        try:
+            self._writer.write(message)
+            raw = await self._reader.readuntil(b"\r\n\r\n")
+        except (asyncio.IncompleteReadError, ConnectionError) as exc:
+            if isinstance(exc, asyncio.IncompleteReadError) and exc.partial:
+                raise
+            await self.close()
+            await self.open()
+            self._writer.write(message)
+            raw = await self._reader.readuntil(b"\r\n\r\n")
+        lines = raw.split(b"\r\n")
+        status, length = int(lines[0].split()[1]), 0
+        for line in lines[1:]:
+            name, _, value = line.partition(b":")
+            name = name.strip().lower()
+            if name == b"content-length":
+                length = int(value)
+            elif name == b"transfer-encoding":
+                raise RuntimeError(f"{method} {path}: chunked answers are not read by this client")
+        payload = await self._reader.readexactly(length) if length else b""
+        return status, (json.loads(payload) if payload else None)
+
+
+async def _checked(conn: Connection, method: str, path: str, body: Any = None) -> Any:
+    status, payload = await conn.request(method, path, body)
+    if status >= 400:
+        raise RuntimeError(f"{method} {path}: {status} {str(payload)[:300]}")
+    return payload
+
+
+# ----------------------------------------------------------------------------- the phases
+async def _wait_active(conn: Connection, sid: int, timeout: float) -> dict:
+    """Wait until the worker computes study ``sid`` (running, or waiting on its HF rows)."""
+    t_end = time.monotonic() + timeout
+    while True:
+        st = await _checked(conn, "GET", f"/v1/studies/{sid}")
+        if st["status"] in ACTIVE or time.monotonic() > t_end:
+            return st
+        await asyncio.sleep(0.5)
+
+
+async def _paced_client(conn: Connection, sid: int, polls: int, interval: float, t0: float,
+                        submit_slot: int, name: str) -> tuple[list[float], list[float]]:
+    """Poll every ``interval`` s from ``t0``; the request of slot ``submit_slot`` is a submit."""
+    poll, submit = [], []
+    last_index = -1
+    n_poll = 0
+    for k in range(polls + 1):
+        scheduled = t0 + k * interval
+        delay = scheduled - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        if k == submit_slot:
+            await _checked(conn, "POST", "/v1/studies", {"spec": SMALL_STUDY, "name": name})
+            submit.append((time.perf_counter() - scheduled) * 1e3)
+            continue
+        if n_poll % 2 == 0:
+            await _checked(conn, "GET", f"/v1/studies/{sid}")
+        else:
+            page = await _checked(conn, "GET", f"/v1/studies/{sid}/iterations?after={last_index}")
+            if page["data"]:
+                last_index = page["data"][-1]["index"]
+        n_poll += 1
+        poll.append((time.perf_counter() - scheduled) * 1e3)
+    return poll, submit
+
+
+async def _timed(conn: Connection, method: str, path: str, body: Any = None) -> float:
+    t = time.perf_counter()
+    await _checked(conn, method, path, body)
+    return (time.perf_counter() - t) * 1e3
+
+
+async def _bench(host: str, port: int, key: str, spec: dict, args, cpu_probe) -> dict:
+    headers = {"Authorization": f"Bearer {key}"}
+    conns = await asyncio.gather(*[Connection(host, port, headers).open() for _ in range(args.clients)])
+    burst_conns: list[Connection] = []
+    main = conns[0]
+    try:
+        sid = (await _checked(main, "POST", "/v1/studies", {"spec": spec}))["id"]
+        before = await _wait_active(main, sid, timeout=180.0)
+        if before["status"] not in ACTIVE:
+            raise RuntimeError(f"study {sid} is {before['status']!r} 180 s after its submission: is the worker up?")
+        await asyncio.sleep(2.0)  # let the worker get into its stride
+        for _ in range(2):  # warm-up: every connection, the pools, prepared statements
+            await asyncio.gather(*[_checked(c, "GET", f"/v1/studies/{sid}") for c in conns])
+            await asyncio.gather(*[_checked(c, "GET", f"/v1/studies/{sid}/iterations?after=0") for c in conns])
+
+        # 1. paced polls with one submit per client
+        status_start = (await _checked(main, "GET", f"/v1/studies/{sid}"))["status"]
+        load_start, cpu_start = os.getloadavg(), cpu_probe()
+        rng = random.Random(5)
+        t0 = time.perf_counter() + 0.05
+        lo, hi = args.polls // 4, max(args.polls // 4 + 1, (3 * args.polls) // 4)
+        results = await asyncio.gather(*[
+            _paced_client(c, sid, args.polls, args.poll_interval, t0 + rng.uniform(0.0, args.poll_interval),
+                          rng.randrange(lo, hi), f"api-bench-{i}") for i, c in enumerate(conns)])
+        paced_wall = time.perf_counter() - t0
+        cpu_end, load_end = cpu_probe(), os.getloadavg()
+        poll = [x for p, _ in results for x in p]
+        submit = [x for _, s in results for x in s]
+        status_mid = (await _checked(main, "GET", f"/v1/studies/{sid}"))["status"]
+
+        # 2. a burst of simultaneous submits (over fresh connections, each used once before)
+        burst_conns = await asyncio.gather(*[Connection(host, port, headers).open() for _ in range(args.burst)])
+        await asyncio.gather(*[_checked(c, "GET", f"/v1/studies/{sid}") for c in burst_conns])
+        await asyncio.sleep(0.5)
+        burst = await asyncio.gather(*[_timed(c, "POST", "/v1/studies", {"spec": SMALL_STUDY, "name": f"burst-{i}"})
+                                       for i, c in enumerate(burst_conns)])
+
+        # 3. closed loop: back-to-back polls
+        await asyncio.sleep(0.5)
+
+        async def closed(c: Connection) -> list[float]:
+            return [await _timed(c, "GET", f"/v1/studies/{sid}") for _ in range(args.closed_polls)]
+
+        t1 = time.perf_counter()
+        closed_lat = [x for lst in await asyncio.gather(*[closed(c) for c in conns]) for x in lst]
+        closed_wall = time.perf_counter() - t1
+
+        st = await _checked(main, "GET", f"/v1/studies/{sid}")
+        # stop the background work: cancel every study of the team (their queued work is then skipped)
+        listed = (await _checked(main, "GET", "/v1/studies?limit=1000"))["data"]
+        for s in listed:
+            if s["status"] not in ("done", "failed", "cancelled"):
+                await _checked(main, "POST", f"/v1/studies/{s['id']}/cancel")
+    finally:
+        await asyncio.gather(*[c.close() for c in conns + burst_conns])
+    return {"poll": poll, "submit": submit, "burst": list(burst), "closed": closed_lat,
+            "paced_wall_s": paced_wall, "closed_wall_s": closed_wall, "study_id": sid,
+            "status": [status_start, status_mid, st["status"]], "progress_end": st.get("progress") or {},
+            "load_start": load_start, "load_end": load_end,
+            "cpu_s": {k: round(cpu_end[k] - cpu_start[k], 2) for k in cpu_end}, "cpu_wall_s": paced_wall}
+
+
+# ----------------------------------------------------------------------------- processes
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -48,87 +250,251 @@ def _dfsm(args, cwd, env, **kw):
                           capture_output=True, **kw)
 
 
-async def _timed(client, method, url, **kw) -> float:
-    t0 = time.perf_counter()
-    r = await client.request(method, url, **kw)
-    dt = (time.perf_counter() - t0) * 1e3
-    if r.status_code >= 400:
-        raise RuntimeError(f"{method} {url}: {r.status_code} {r.text[:200]}")
-    return dt
+def _redact(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
 
 
-async def _bench(base: str, key: str, clients: int, polls: int, submits: int) -> dict:
-    headers = {"Authorization": f"Bearer {key}"}
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=30.0) as c:
-        r = await c.post("/v1/studies", json={"spec": STUDY})
-        r.raise_for_status()
-        sid = r.json()["id"]
+def _pg_database(stack: ExitStack, admin_url: str) -> str:
+    """A new empty PostgreSQL database on ``admin_url``'s server, dropped when ``stack`` closes."""
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.pool import NullPool
 
-        async def poller():
-            out = []
-            for i in range(polls):
-                url = f"/v1/studies/{sid}" if i % 2 == 0 else f"/v1/studies/{sid}/iterations?after=0"
-                out.append(await _timed(c, "GET", url))
-            return out
+    from service.config import normalize_database_url
 
-        t0 = time.perf_counter()
-        poll = [x for lst in await asyncio.gather(*[poller() for _ in range(clients)]) for x in lst]
-        poll_wall = time.perf_counter() - t0
-        sub = await asyncio.gather(*[_timed(c, "POST", "/v1/studies", json={"spec": STUDY, "name": f"api-bench-{i}"})
-                                     for i in range(submits)])
-        status = (await c.get(f"/v1/studies/{sid}")).json()["status"]
-    return {"poll": poll, "submit": list(sub), "poll_wall_s": poll_wall, "first_study_status": status}
+    admin = make_url(normalize_database_url(admin_url))
+    engine = create_engine(admin, isolation_level="AUTOCOMMIT", poolclass=NullPool, connect_args={"connect_timeout": 5})
+    name = f"dfsm_bench_{secrets.token_hex(5)}"
+    try:
+        with engine.connect() as conn:
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+    except Exception as exc:  # noqa: BLE001
+        engine.dispose()
+        sys.exit(f"cannot create a database on {_redact(str(admin))}: {getattr(exc, 'orig', exc)}\n"
+                 "(the benchmark needs PostgreSQL: --pg-admin-url names a user allowed to CREATE DATABASE)")
+
+    def drop() -> None:
+        with engine.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        engine.dispose()
+
+    stack.callback(drop)
+    return admin.set(database=name).render_as_string(hide_password=False)
+
+
+def _redis_prefix(stack: ExitStack, url: str) -> str:
+    """A private Redis key prefix; its keys are deleted when ``stack`` closes."""
+    import redis
+
+    client = redis.Redis.from_url(url, socket_timeout=5)
+    try:
+        client.ping()
+    except redis.RedisError as exc:
+        sys.exit(f"Redis is not reachable at {url}: {exc}")
+    prefix = f"dfsm-bench-{secrets.token_hex(5)}:"
+
+    def clean() -> None:
+        keys = list(client.scan_iter(match=prefix + "*", count=1000))
+        if keys:
+            client.delete(*keys)
+        client.close()
+
+    stack.callback(clean)
+    return prefix
+
+
+def _stop(proc: subprocess.Popen, grace: float) -> None:
+    """SIGTERM the process group of ``proc`` (started with ``start_new_session``), then SIGKILL."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    except ProcessLookupError:
+        pass
+
+
+def _nice(level: int):
+    def pre() -> None:
+        os.nice(level)
+    return pre
+
+
+def _deprioritize(pid: int, level: int) -> str:
+    """Lower the CPU share of ``pid``'s session (it was started with ``start_new_session``).
+
+    With the kernel's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``)
+    CPU time is shared between sessions first, and a process's own nice value only counts
+    within its session: the worker's ``nice`` alone would still take as much CPU as the
+    API's session. So the session's autogroup gets the nice value too.
+    """
+    try:
+        with open(f"/proc/{pid}/autogroup", "w") as f:
+            f.write(str(level))
+        with open(f"/proc/{pid}/autogroup") as f:
+            return f"process nice {level}, session {f.read().split()[0].lstrip('/')} nice {level}"
+    except OSError:
+        return f"process nice {level} (no autogroup scheduling here)"
+
+
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _group_cpu_s(pgid: int) -> float:
+    """CPU seconds (user + system) of the live processes of process group ``pgid``."""
+    total = 0
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            fields = open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid:
+            total += int(fields[11]) + int(fields[12])
+    return total / _TICK
+
+
+def _wait_up(base: str, proc: subprocess.Popen, what: str) -> None:
+    for _ in range(300):
+        if proc.poll() is not None:
+            sys.exit(f"{what} exited with code {proc.returncode}")
+        try:
+            if httpx.get(f"{base}/v1/health", timeout=1.0).status_code < 500:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    sys.exit(f"{what} did not come up")
+
+
+def _pct(values, q) -> float:
+    return round(float(np.percentile(np.asarray(values), q)), 2)
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clients", type=int, default=50)
-    ap.add_argument("--polls", type=int, default=20)
-    ap.add_argument("--submits", type=int, default=50)
+    ap.add_argument("--clients", type=int, default=50, help="Concurrent clients (one connection each).")
+    ap.add_argument("--poll-interval", type=float, default=0.25, help="Seconds between a client's polls.")
+    ap.add_argument("--polls", type=int, default=40, help="Polls per client (one more slot is its submit).")
+    ap.add_argument("--burst", type=int, default=50, help="Simultaneous submits of the burst phase.")
+    ap.add_argument("--closed-polls", type=int, default=10, help="Back-to-back polls per client (closed loop).")
+    ap.add_argument("--api-workers", type=int, default=2, help="uvicorn worker processes.")
+    ap.add_argument("--worker-concurrency", type=int, default=2, help="Celery pool processes computing the study.")
+    ap.add_argument("--worker-nice", type=int, default=10, help="Niceness of the Celery worker (background load).")
+    ap.add_argument("--pg-admin-url", default=os.environ.get("DFSM_BENCH_POSTGRES_URL",
+                                                             "postgresql://postgres@127.0.0.1:5432/test"),
+                    help="PostgreSQL connection allowed to CREATE DATABASE.")
+    ap.add_argument("--redis-url", default=os.environ.get("DFSM_BENCH_REDIS_URL", "redis://127.0.0.1:6379/0"))
     args = ap.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "DFSM_REDIS_URL", "DATABASE_URL",
-                                                                 "DFSM_DATABASE_URL")}
-        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-        up = _dfsm(["db", "upgrade"], tmp, env, timeout=120)
+    spec = yaml.safe_load(STUDY_FILE.read_text())
+    try:
+        import uvloop  # the client's loop; uvicorn uses it too when installed
+    except ImportError:  # pragma: no cover
+        uvloop = None
+    with ExitStack() as stack:
+        tmp = stack.enter_context(tempfile.TemporaryDirectory())
+        db_url = _pg_database(stack, args.pg_admin_url)
+        prefix = _redis_prefix(stack, args.redis_url)
+        env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "DATABASE_URL")}
+        env.update({
+            "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+            "DFSM_ENV": "production",
+            "DFSM_DATABASE_URL": db_url,
+            "DFSM_REDIS_URL": args.redis_url,
+            "DFSM_REDIS_KEY_PREFIX": prefix,
+            "DFSM_ARTIFACT_DIR": str(Path(tmp) / "artifacts"),
+            "DFSM_API_KEY_PEPPER": secrets.token_urlsafe(32),
+        })
+        up = _dfsm(["db", "upgrade"], tmp, env, timeout=300)
         if up.returncode:
             sys.exit(f"dfsm db upgrade failed: {up.stderr}")
-        made = _dfsm(["team", "create", "bench"], tmp, env, timeout=60)
+        made = _dfsm(["team", "create", "bench"], tmp, env, timeout=120)
         if made.returncode:
             sys.exit(f"dfsm team create failed: {made.stderr}")
         key = made.stdout.strip().splitlines()[-1].strip()
+
+        worker_log = open(Path(tmp) / "worker.log", "w")
+        stack.callback(worker_log.close)
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "worker", "--queues", "control,lofi,hifi",
+             "--concurrency", str(args.worker_concurrency), "--loglevel", "WARNING", "-n", f"{prefix[:-1]}@%h"],
+            cwd=tmp, env=env, stdout=worker_log, stderr=subprocess.STDOUT, start_new_session=True,
+            preexec_fn=_nice(args.worker_nice))
+        stack.callback(_stop, worker, 10.0)
+        priority = _deprioritize(worker.pid, args.worker_nice)
         port = _free_port()
-        server = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
-                                   "--port", str(port), "--log-level", "warning"], cwd=tmp, env=env)
-        base = f"http://127.0.0.1:{port}"
-        try:
-            for _ in range(100):
-                try:
-                    if httpx.get(f"{base}/v1/health", timeout=1.0).status_code < 500:
-                        break
-                except httpx.HTTPError:
-                    pass
-                time.sleep(0.2)
-            else:
-                sys.exit("the server did not come up")
-            res = asyncio.run(_bench(base, key, args.clients, args.polls, args.submits))
-        finally:
-            server.terminate()
-            server.wait(timeout=20)
-    poll, sub = np.array(res["poll"]), np.array(res["submit"])
-    print(f"{args.clients} clients x {args.polls} polls: p50 {np.percentile(poll, 50):.1f} ms, "
-          f"p99 {np.percentile(poll, 99):.1f} ms ({len(poll) / res['poll_wall_s']:.0f} requests/s)")
-    print(f"{args.submits} concurrent submits: p50 {np.percentile(sub, 50):.1f} ms, p99 {np.percentile(sub, 99):.1f} ms")
-    print(f"the running study was {res['first_study_status']!r} during the measurement")
+        server = subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "service.app:create_app", "--factory", "--host", "127.0.0.1",
+             "--port", str(port), "--workers", str(args.api_workers), "--log-level", "warning"],
+            cwd=tmp, env=env, start_new_session=True)
+        stack.callback(_stop, server, 20.0)
+        _wait_up(f"http://127.0.0.1:{port}", server, "the API server")
+        where = {
+            "api": f"uvicorn service.app:create_app --workers {args.api_workers} (process group {server.pid}), "
+                   f"http://127.0.0.1:{port}; the app sends work to Celery, runs none",
+            "worker": f"dfsm worker -Q control,lofi,hifi -c {args.worker_concurrency} at {priority} "
+                      f"(process group {worker.pid}), computing the study",
+            "database": f"PostgreSQL {_redact(db_url)}",
+            "broker": f"Redis {args.redis_url} (key prefix {prefix})",
+            "clients": f"{args.clients} clients + {args.burst} burst connections, asyncio in this process "
+                       f"(pid {os.getpid()})",
+        }
+        for k, v in where.items():
+            print(f"{k}: {v}")
+
+        def cpu_probe() -> dict:
+            return {"api": _group_cpu_s(server.pid), "worker": _group_cpu_s(worker.pid),
+                    "clients": time.process_time()}
+
+        run = (lambda c: uvloop.run(c)) if uvloop is not None else asyncio.run
+        res = run(_bench("127.0.0.1", port, key, spec, args, cpu_probe))
+    poll, sub, burst, closed = res["poll"], res["submit"], res["burst"], res["closed"]
+    p = res["progress_end"]
+    print(f"running study {res['study_id']} ({STUDY_FILE.name}): {res['status'][0]!r} at the start, "
+          f"{res['status'][1]!r} after the polls, {res['status'][2]!r} at the end (phase {p.get('phase')!r}, "
+          f"n_hf {p.get('n_hf')}, n_lf {p.get('n_lf')})")
+    print(f"load average (1, 5, 15 min): {' '.join(f'{x:.2f}' for x in res['load_start'])} before the polls, "
+          f"{' '.join(f'{x:.2f}' for x in res['load_end'])} after")
+    cpu = res["cpu_s"]
+    print(f"CPU seconds during the {res['cpu_wall_s']:.1f} s of polls: api {cpu['api']:.1f}, "
+          f"worker {cpu['worker']:.1f}, clients {cpu['clients']:.1f}")
+    print(f"{args.clients} clients polling every {args.poll_interval:g} s ({len(poll)} polls, "
+          f"{len(poll) / res['paced_wall_s']:.0f} requests/s): p50 {_pct(poll, 50)} ms, p99 {_pct(poll, 99)} ms, "
+          f"max {max(poll):.1f} ms")
+    print(f"{len(sub)} submits among them: p50 {_pct(sub, 50)} ms, p99 {_pct(sub, 99)} ms, max {max(sub):.1f} ms")
+    print(f"burst of {len(burst)} simultaneous submits: p50 {_pct(burst, 50)} ms, p99 {_pct(burst, 99)} ms")
+    print(f"closed loop, {args.clients} clients back to back: {len(closed) / res['closed_wall_s']:.0f} requests/s, "
+          f"p50 {_pct(closed, 50)} ms, p99 {_pct(closed, 99)} ms")
     result = {
-        "poll_p50_ms": round(float(np.percentile(poll, 50)), 2),
-        "poll_p99_ms": round(float(np.percentile(poll, 99)), 2),
-        "submit_p50_ms": round(float(np.percentile(sub, 50)), 2),
-        "submit_p99_ms": round(float(np.percentile(sub, 99)), 2),
+        "poll_p50_ms": _pct(poll, 50),
+        "poll_p99_ms": _pct(poll, 99),
+        "submit_p50_ms": _pct(sub, 50),
+        "submit_p99_ms": _pct(sub, 99),
         "clients": args.clients,
-        "requests": int(len(poll) + len(sub)),
-        "study_status_during": res["first_study_status"],
+        "poll_interval_s": args.poll_interval,
+        "polls": len(poll),
+        "submits": len(sub),
+        "poll_rps": round(len(poll) / res["paced_wall_s"], 1),
+        "submit_burst": len(burst),
+        "submit_burst_p50_ms": _pct(burst, 50),
+        "submit_burst_p99_ms": _pct(burst, 99),
+        "closed_loop_rps": round(len(closed) / res["closed_wall_s"], 1),
+        "closed_loop_p50_ms": _pct(closed, 50),
+        "closed_loop_p99_ms": _pct(closed, 99),
+        "api_workers": args.api_workers,
+        "worker_concurrency": args.worker_concurrency,
+        "worker_nice": args.worker_nice,
+        "database": "postgresql",
+        "broker": "redis",
+        "study_status_during": res["status"][:2],
+        "cpu_s_during_polls": cpu,
+        "load_avg_1m": [round(res["load_start"][0], 2), round(res["load_end"][0], 2)],
     }
     print(json.dumps(result))
     return result

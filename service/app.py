@@ -9,7 +9,8 @@ Error answers are always ``{"detail": ...}``:
 - 401 ``Invalid or missing API key``;
 - 404 with a fixed detail per resource (``Dataset not found``) for a missing id and for
   another team's id alike (:class:`~service.db.repository.NotFound`);
-- 409 for conflicts (:class:`~service.db.repository.Conflict`, stale optimizer state);
+- 409 for conflicts (:class:`~service.db.repository.Conflict`, stale optimizer state, an HF
+  request that is already answered);
 - 413 / 415 for uploads that are too large or not multipart;
 - 422 for bad input: request validation (FastAPI's list naming each field), and every
   ``ValueError``, which includes every error of :mod:`dfsm_core` (its message as detail);
@@ -31,9 +32,10 @@ from .artifacts import ArtifactStore
 from .config import Settings, get_settings
 from .db import repository as repo
 from .db.schema import check_schema
-from .db.session import make_engine, make_session_factory
+from .db.session import make_engine, make_read_session_factory, make_session_factory
 from .deps import Database
-from .routes import datasets, evaluations, health, studies, teams
+from .routes import datasets, evaluations, health, hf_requests, studies, teams
+from .routes import models as models_routes
 
 __all__ = ["create_app", "API_PREFIX"]
 
@@ -79,6 +81,24 @@ def _install_error_handlers(app: FastAPI) -> None:
         return _detail(status.HTTP_500_INTERNAL_SERVER_ERROR, "Internal server error")
 
 
+def _preload_request_imports(settings: Settings) -> None:
+    """Import now what the first requests would otherwise import.
+
+    ``POST /v1/studies`` validates the specification with the study layer, which
+    :mod:`service.studies_service` and :mod:`workers.study_specs` import lazily (the CLI's
+    numerical commands must not pay for it), and the first Celery message loads kombu's Redis
+    transport. Imported inside a request they take 1-2 s of CPU holding the GIL (NumPy,
+    SciPy, Numba, the optimizer) and stall every request of the process meanwhile: polls of
+    1-2 s were measured after each API process's first submission. A server imports them
+    before it serves.
+    """
+    import dfsm_core.studies  # noqa: F401
+    import workers.study_specs  # noqa: F401
+
+    if settings.redis_url:
+        import kombu.transport.redis  # noqa: F401
+
+
 def create_app(settings: Optional[Settings] = None) -> FastAPI:
     """Build the API for ``settings`` (default: from the environment).
 
@@ -90,7 +110,8 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
         The database cannot be reached.
     """
     settings = settings or get_settings()
-    engine = make_engine(settings.database_url)
+    _preload_request_imports(settings)
+    engine = make_engine(settings.database_url, **settings.engine_options())
     try:
         check_schema(engine)
     except BaseException:
@@ -116,8 +137,10 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.db = Database(engine=engine, sessions=make_session_factory(engine))
+    app.state.read_sessions = make_read_session_factory(engine)  # the GET routes' (autocommit)
     app.state.artifacts = store
     _install_error_handlers(app)
-    for module in (health, teams, datasets, studies, evaluations):
+    for module in (health, teams, datasets, studies, evaluations, hf_requests):
         app.include_router(module.router, prefix=API_PREFIX)
+    app.include_router(models_routes.router, prefix=API_PREFIX)
     return app

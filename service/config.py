@@ -19,7 +19,20 @@ DFSM_REDIS_URL            unset                                broker; unset = i
 DFSM_ARTIFACT_DIR         ``./.dfsm/artifacts``                uploaded files, models, bundles
 DFSM_MAX_UPLOAD_BYTES     ``200000000`` (200 MB)               total file bytes per upload
 DFSM_API_KEY_PEPPER       ``changethis`` (placeholder)         secret mixed into key hashes
+DFSM_DB_POOL_SIZE         ``10``                               PostgreSQL connections an API
+                                                               process keeps open
+DFSM_DB_MAX_OVERFLOW      ``30``                               extra connections it may open
+                                                               under a burst (closed after)
 ========================  ===================================  ==============================
+
+An API process runs its synchronous work on AnyIO's 40 threads, and its pool may open as many
+connections (10 kept open, 30 more under a burst). Fewer is not safe: a request of the write
+routes holds its connection between the thread hops of its dependencies, so with SQLAlchemy's
+default 5 + 10 a burst of 70 simultaneous submissions to one process took every connection
+and every thread, each waiting for the other, until the pool timeout (30 s, then 500 errors);
+with 40, 70 at once go through (100 at once still lock: the cure is in the write routes, not
+the pool). Two API processes at their peak use 80 of PostgreSQL's default 100 connections:
+lower both numbers when more processes share the server. SQLite (one writer, a file) keeps SQLAlchemy's defaults.
 
 The API key pepper is refused while it is the placeholder unless ``DFSM_ENV`` is
 ``development`` (where it is only logged as a warning). Changing the pepper invalidates
@@ -82,6 +95,9 @@ class Settings(BaseSettings):
     )
     artifact_dir: Path = Field(Path("./.dfsm/artifacts"), description="Folder of stored files.")
     max_upload_bytes: int = Field(200_000_000, gt=0, description="Total file bytes accepted per upload request.")
+    db_pool_size: int = Field(10, ge=1, description="PostgreSQL connections an API process keeps in its pool.")
+    db_max_overflow: int = Field(30, ge=0, description="Connections beyond the pool opened under a burst, closed "
+                                                       "when returned.")
     api_key_pepper: SecretStr = Field(
         SecretStr(PLACEHOLDER_SECRET),
         description="Secret mixed into the SHA-256 of every API key (HMAC); never stored in the database.",
@@ -116,6 +132,13 @@ class Settings(BaseSettings):
     def is_sqlite(self) -> bool:
         """True when the database is SQLite (the embedded default)."""
         return self.database_url.startswith("sqlite")
+
+    def engine_options(self) -> dict:
+        """Keyword arguments of :func:`service.db.session.make_engine` for the API's engine:
+        the pool size for PostgreSQL, nothing for SQLite."""
+        if self.is_sqlite:
+            return {}
+        return {"pool_size": self.db_pool_size, "max_overflow": self.db_max_overflow}
 
     def pepper(self) -> bytes:
         """The API key pepper as bytes (for :mod:`service.auth`)."""

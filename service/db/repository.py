@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any, Iterable, Mapping, Optional, Sequence, TypeVar
 
-from sqlalchemy import Select, func, or_, select, update
+from sqlalchemy import Select, bindparam, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from ..auth import generate_api_key, hash_api_key, key_prefix, looks_like_key
 from .models import (
@@ -78,7 +78,8 @@ __all__ = [
     "claim_evaluation", "claim_next_evaluation", "heartbeat_evaluation", "put_evaluation_result",
     "retry_evaluation", "sweep_stale_evaluations",
     # HF requests
-    "create_hf_request", "get_hf_request", "list_hf_requests", "set_hf_request_status",
+    "create_hf_request", "get_hf_request", "list_hf_requests", "list_team_hf_requests", "set_hf_request_status",
+    "attach_hf_bundle", "answer_hf_request",
     # Pareto
     "replace_pareto_points", "list_pareto_points",
 ]
@@ -91,6 +92,30 @@ M = TypeVar("M", bound=Base)
 TERMINAL_STUDY_STATUSES = frozenset({StudyStatus.DONE.value, StudyStatus.FAILED.value, StudyStatus.CANCELLED.value})
 _TERMINAL_EVAL = (EvalState.DONE.value, EvalState.FAILED.value)
 MAX_PAGE = 1000
+#: Loader option of the API's study reads: the optimizer state stays unread until accessed.
+_NO_STATE = (defer(Study.optimizer_state),)
+
+# The statements of the reads every API request or poll makes, built once with bound
+# parameters: building a SELECT and computing its cache key each time cost about as much as
+# running it (0.1-0.3 ms of a 1-2 ms request).
+#: The team of a presented, unrevoked key (by its HMAC; ``key_hash`` is UNIQUE).
+_SQL_KEY_TEAM = (select(Team).join(ApiKey, ApiKey.team_id == Team.id)
+                 .where(ApiKey.key_hash == bindparam("key_hash"), ApiKey.revoked_at.is_(None)))
+_SQL_STUDY = select(Study).where(Study.id == bindparam("study_id"))
+_SQL_TEAM_STUDY = _SQL_STUDY.where(Study.team_id == bindparam("team_id"))
+#: ``get_study`` by (team given, with optimizer state).
+_SQL_GET_STUDY = {(False, True): _SQL_STUDY, (True, True): _SQL_TEAM_STUDY,
+                  (False, False): _SQL_STUDY.options(*_NO_STATE), (True, False): _SQL_TEAM_STUDY.options(*_NO_STATE)}
+_SQL_TEAM_STUDY_ID = select(Study.id).where(Study.id == bindparam("study_id"), Study.team_id == bindparam("team_id"))
+_ITERATIONS = [Iteration.study_id == bindparam("study_id")]
+_ITERATIONS_AFTER = _ITERATIONS + [Iteration.index > bindparam("after")]
+#: ``list_iterations`` (rows, count) by whether ``after`` is given.
+_SQL_ITERATIONS = {
+    after: (select(Iteration).where(*where).order_by(Iteration.index)
+            .offset(bindparam("offset")).limit(bindparam("limit")),
+            select(func.count()).select_from(Iteration).where(*where))
+    for after, where in ((False, _ITERATIONS), (True, _ITERATIONS_AFTER))
+}
 
 
 # --------------------------------------------------------------------------- errors
@@ -143,11 +168,25 @@ def _page_args(offset: int, limit: int) -> tuple[int, int]:
 
 
 def _page(session: Session, model: type[M], where: Sequence[Any], order: Sequence[Any],
-          offset: int, limit: int) -> tuple[list[M], int]:
+          offset: int, limit: int, options: Sequence[Any] = ()) -> tuple[list[M], int]:
+    """One page of ``model`` rows and the number of rows matching ``where`` (all pages)."""
     offset, limit = _page_args(offset, limit)
-    count = session.scalar(select(func.count()).select_from(model).where(*where)) or 0
-    rows = session.scalars(select(model).where(*where).order_by(*order).offset(offset).limit(limit)).all()
-    return list(rows), int(count)
+    rows = list(session.scalars(select(model).where(*where).order_by(*order).offset(offset).limit(limit)
+                                .options(*options)).all())
+    return rows, _page_count(rows, offset, limit,
+                             lambda: session.scalar(select(func.count()).select_from(model).where(*where)))
+
+
+def _page_count(rows: Sequence[Any], offset: int, limit: int, count: Any) -> int:
+    """The number of matching rows (all pages) of a page of ``rows``; ``count()`` runs the COUNT.
+
+    The ``COUNT`` is only run when the page does not tell it: a page shorter than ``limit``
+    that has rows, or an empty first page, ends the result, so the count is ``offset`` plus
+    its length (a poll with ``?after=`` that finds nothing new costs one query, not two).
+    """
+    if 0 < len(rows) < limit or (not rows and offset == 0):
+        return offset + len(rows)
+    return int(count() or 0)
 
 
 def _insert_ignore(session: Session, model: type[Base], values: Mapping[str, Any], keys: Sequence[str]) -> bool:
@@ -271,10 +310,10 @@ def authenticate_key(session: Session, key: str, pepper: bytes) -> Team:
     """
     if not key or not looks_like_key(key):
         raise InvalidKey("malformed API key")
-    row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_api_key(key, pepper)))
-    if row is None or row.revoked_at is not None:
+    team = session.scalar(_SQL_KEY_TEAM, {"key_hash": hash_api_key(key, pepper)})
+    if team is None:
         raise InvalidKey("unknown or revoked API key")
-    return row.team
+    return team
 
 
 # --------------------------------------------------------------------------- datasets
@@ -468,16 +507,19 @@ def create_study(session: Session, team_id: int, name: str, kind: str, fidelity:
     return row
 
 
-def get_study(session: Session, study_id: int, team_id: Optional[int] = None) -> Study:
+def get_study(session: Session, study_id: int, team_id: Optional[int] = None, *, with_state: bool = True) -> Study:
     """A study by id; with ``team_id`` only the team's (workers pass no team).
+
+    ``with_state=False`` leaves the optimizer state (the largest column, which no API
+    response shows) unread: it is loaded on first access, while the session is open.
 
     Raises
     ------
     NotFound
         Missing, or another team's ("Study not found").
     """
-    where = [Study.id == study_id] + ([Study.team_id == team_id] if team_id is not None else [])
-    row = session.scalar(select(Study).where(*where))
+    params = {"study_id": study_id} if team_id is None else {"study_id": study_id, "team_id": team_id}
+    row = session.scalar(_SQL_GET_STUDY[team_id is not None, bool(with_state)], params)
     if row is None:
         raise NotFound("Study not found")
     return row
@@ -485,7 +527,8 @@ def get_study(session: Session, study_id: int, team_id: Optional[int] = None) ->
 
 def list_studies(session: Session, team_id: int, offset: int = 0, limit: int = 100,
                  status: Optional[str] = None) -> tuple[list[Study], int]:
-    """The team's studies (optionally of one status), newest first, and their count.
+    """The team's studies (optionally of one status), newest first, and their count (the
+    optimizer states are not read; see :func:`get_study`).
 
     Raises
     ------
@@ -495,7 +538,7 @@ def list_studies(session: Session, team_id: int, offset: int = 0, limit: int = 1
     where = [Study.team_id == team_id]
     if status is not None:
         where.append(Study.status == _one_of(status, StudyStatus, "study status"))
-    return _page(session, Study, where, [Study.id.desc()], offset, limit)
+    return _page(session, Study, where, [Study.id.desc()], offset, limit, options=_NO_STATE)
 
 
 def claim_study(session: Session, study_id: int, worker: str,
@@ -707,8 +750,9 @@ def append_iteration(session: Session, study_id: int, index: int, *, center: Any
 
 
 def _check_study_team(session: Session, study_id: int, team_id: Optional[int]) -> None:
-    if team_id is not None:
-        get_study(session, study_id, team_id=team_id)
+    """Raise :class:`NotFound` unless the study exists and is the team's (reads its id only)."""
+    if team_id is not None and session.scalar(_SQL_TEAM_STUDY_ID, {"study_id": study_id, "team_id": team_id}) is None:
+        raise NotFound("Study not found")
 
 
 def list_iterations(session: Session, study_id: int, *, team_id: Optional[int] = None, after: Optional[int] = None,
@@ -722,9 +766,12 @@ def list_iterations(session: Session, study_id: int, *, team_id: Optional[int] =
     ValueError
         Bad paging.
     """
+    offset, limit = _page_args(offset, limit)
     _check_study_team(session, study_id, team_id)
-    where = [Iteration.study_id == study_id] + ([Iteration.index > after] if after is not None else [])
-    return _page(session, Iteration, where, [Iteration.index], offset, limit)
+    rows_sql, count_sql = _SQL_ITERATIONS[after is not None]
+    params: dict[str, Any] = {"study_id": study_id} if after is None else {"study_id": study_id, "after": after}
+    rows = list(session.scalars(rows_sql, {**params, "offset": offset, "limit": limit}).all())
+    return rows, _page_count(rows, offset, limit, lambda: session.scalar(count_sql, params))
 
 
 # --------------------------------------------------------------------------- evaluations
@@ -992,6 +1039,67 @@ def list_hf_requests(session: Session, study_id: int, *, team_id: Optional[int] 
     return _page(session, HFRequest, where, [HFRequest.id], offset, limit)
 
 
+def list_team_hf_requests(session: Session, team_id: int, *, status: Optional[str] = None,
+                          study_id: Optional[int] = None, offset: int = 0,
+                          limit: int = 100) -> tuple[list[HFRequest], int]:
+    """The team's HF requests by id (optionally of one study, in one status) and their count.
+
+    Raises
+    ------
+    NotFound
+        ``study_id`` is missing or another team's ("Study not found").
+    ValueError
+        Unknown ``status`` or bad paging.
+    """
+    if study_id is not None:
+        get_study(session, study_id, team_id=team_id)
+    where = [HFRequest.study_id.in_(select(Study.id).where(Study.team_id == team_id))]
+    if study_id is not None:
+        where.append(HFRequest.study_id == study_id)
+    if status is not None:
+        where.append(HFRequest.status == _one_of(status, HFRequestStatus, "HF request status"))
+    return _page(session, HFRequest, where, [HFRequest.id], offset, limit)
+
+
+def attach_hf_bundle(session: Session, request_id: int, bundle_path: str, manifest: Mapping[str, Any]) -> HFRequest:
+    """Record the bundle (artifact path) and manifest of a request.
+
+    Raises
+    ------
+    NotFound
+        No such request ("HF request not found").
+    """
+    row = get_hf_request(session, request_id)
+    row.bundle_path = bundle_path
+    row.manifest = dict(manifest)
+    session.flush()
+    return row
+
+
+def answer_hf_request(session: Session, request_id: int, uploads: Sequence[Mapping[str, Any]]) -> HFRequest:
+    """Mark a pending request answered (``pending`` -> ``uploaded``) with its accepted files.
+
+    One conditional ``UPDATE ... WHERE status = 'pending'``: of two concurrent uploads one
+    wins, the other gets :class:`Conflict` (and must store nothing).
+
+    Raises
+    ------
+    NotFound
+        No such request ("HF request not found").
+    Conflict
+        The request is not pending any more (already answered).
+    """
+    ids = _conditional_update(
+        session, HFRequest, [HFRequest.id == request_id, HFRequest.status == HFRequestStatus.PENDING.value],
+        {"status": HFRequestStatus.UPLOADED.value, "uploads": [dict(u) for u in uploads], "uploaded_at": utcnow()},
+    )
+    if not ids:
+        row = get_hf_request(session, request_id)
+        raise Conflict(f"HF request {request_id} is already answered (status {row.status}): its results are stored; "
+                       "nothing was changed")
+    return _reload(session, HFRequest, request_id)  # type: ignore[return-value]
+
+
 def set_hf_request_status(session: Session, request_id: int, status: str, *,
                           expected: Optional[Iterable[str]] = None, bundle_path: Optional[str] = None) -> bool:
     """Conditionally change an HF request's status (from ``expected``, default any); True if changed.
@@ -1052,3 +1160,14 @@ def list_pareto_points(session: Session, study_id: int, team_id: Optional[int] =
     """
     _check_study_team(session, study_id, team_id)
     return list(session.scalars(select(ParetoPoint).where(ParetoPoint.study_id == study_id).order_by(ParetoPoint.id)))
+
+
+# --------------------------------------------------------------------------- DFSM model fits (sweeper)
+def sweep_stale_models(session: Session, stale_after_s: float, max_attempts: int) -> SweepResult:
+    """As :func:`sweep_stale_evaluations` for running model fits (back to ``queued``, or
+    ``failed`` with ``error`` set). Raises ``ValueError`` for negative arguments."""
+    return _sweep(session, DFSMModel, ModelStatus.RUNNING.value, ModelStatus.QUEUED.value, ModelStatus.FAILED.value,
+                  "error", stale_after_s, max_attempts, {})
+
+
+__all__.append("sweep_stale_models")

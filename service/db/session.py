@@ -8,6 +8,10 @@ conditional ``UPDATE`` is the first statement of its transaction and waits for, 
 any concurrent writer's commit. PostgreSQL engines use psycopg 3 and ``pool_pre_ping``.
 
 Sessions never expire objects on commit (API responses are built after the commit).
+:func:`make_read_session_factory` gives sessions for read-only work (the API's GET routes)
+on the same pool in autocommit mode: no ``BEGIN`` and ``ROLLBACK`` round trips around their
+queries. Each statement then sees the data committed when it starts, which is what a
+``READ COMMITTED`` transaction (PostgreSQL's default) gives each statement anyway.
 """
 from __future__ import annotations
 
@@ -21,7 +25,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from ..config import normalize_database_url
 
-__all__ = ["make_engine", "make_session_factory", "session_scope", "redact_url", "SQLITE_BUSY_TIMEOUT_S"]
+__all__ = ["make_engine", "make_session_factory", "make_read_session_factory", "session_scope", "redact_url",
+           "SQLITE_BUSY_TIMEOUT_S"]
 
 #: Seconds a SQLite connection waits for another writer before "database is locked".
 SQLITE_BUSY_TIMEOUT_S = 30.0
@@ -80,6 +85,13 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:
     """A session factory bound to ``engine`` that does not expire objects on commit."""
     return sessionmaker(bind=engine, expire_on_commit=False, autoflush=True)
+
+
+def make_read_session_factory(engine: Engine) -> sessionmaker[Session]:
+    """Sessions for read-only work on ``engine``'s pool, in autocommit mode (see the module
+    docstring). Never write with them: every statement would commit on its own."""
+    return sessionmaker(bind=engine.execution_options(isolation_level="AUTOCOMMIT"), expire_on_commit=False,
+                        autoflush=False)
 
 
 @contextmanager
