@@ -99,6 +99,42 @@ def _preload_request_imports(settings: Settings) -> None:
         import kombu.transport.redis  # noqa: F401
 
 
+class _InFlightLimit:
+    """ASGI middleware: at most ``limit`` HTTP requests in the app at once; the others wait in
+    the event loop, holding neither a thread nor a database connection.
+
+    A synchronous route's dependencies and handler run in separate thread trips and its
+    session keeps its connection in between. With more requests in flight than the pool has
+    connections, every thread can end up waiting for a connection held by a request that
+    waits for a thread (measured: 100 simultaneous submits to one process hung 30 s, then
+    500s). With ``limit`` <= the pool's connections, each admitted request can get one.
+    """
+
+    def __init__(self, app, limit: int) -> None:
+        self.app, self.limit = app, max(1, int(limit))
+        self._sem = None
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        if self._sem is None:  # made in the running loop
+            import anyio
+
+            self._sem = anyio.Semaphore(self.limit)
+        async with self._sem:
+            await self.app(scope, receive, send)
+
+
+def _pool_capacity(engine) -> int:
+    """Connections ``engine``'s pool can hand out at once (pool size + overflow)."""
+    pool = engine.pool
+    size = getattr(pool, "size", None)
+    if not callable(size):  # NullPool / StaticPool / SingletonThreadPool: no queue to exhaust
+        return 40
+    overflow = max(0, int(getattr(pool, "_max_overflow", 0)))
+    return max(1, int(size()) + overflow)
+
+
 def create_app(settings: Optional[Settings] = None) -> FastAPI:
     """Build the API for ``settings`` (default: from the environment).
 
@@ -143,4 +179,5 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     for module in (health, teams, datasets, studies, evaluations, hf_requests):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(models_routes.router, prefix=API_PREFIX)
+    app.add_middleware(_InFlightLimit, limit=_pool_capacity(engine))
     return app

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import re
+import time
 
 import pytest
 from sqlalchemy import event
@@ -210,3 +211,37 @@ def test_pool_settings(backend, db_url, tmp_path, monkeypatch):
         assert (pool.size(), pool._max_overflow) == (7, 9)
     finally:
         app.state.db.engine.dispose()
+
+
+def test_more_simultaneous_submits_than_pool_connections_all_succeed(backend, db_url, tmp_path, make_team):
+    """64 simultaneous submits (more than the 40 threads) against a pool of 2 connections (PostgreSQL; SQLite's default
+    pool holds 15): every one is a 201. Without the app's in-flight limit the threads and
+    connections wait on each other until the pool timeout, then answer 500."""
+    import asyncio
+    import copy
+
+    import httpx
+
+    from service.app import create_app
+    from workers.dispatch import RecordingDispatcher
+
+    from .test_studies_api import TINY
+
+    s = Settings(database_url=db_url, artifact_dir=tmp_path / "a", api_key_pepper=TEST_PEPPER, env="test",
+                 redis_url=None, db_pool_size=2, db_max_overflow=0)
+    app = create_app(s)
+    app.state.dispatcher = RecordingDispatcher()  # jobs recorded, not run
+    team = make_team("burst")
+
+    async def burst():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test", timeout=60.0) as c:
+            return await asyncio.gather(*[
+                c.post("/v1/studies", json={"spec": copy.deepcopy(TINY), "name": f"s{i}"}, headers=team.headers)
+                for i in range(64)])
+
+    t0 = time.monotonic()
+    replies = asyncio.run(burst())
+    assert [r.status_code for r in replies] == [201] * 64, [r.text for r in replies if r.status_code != 201][:2]
+    assert time.monotonic() - t0 < 25.0, "no request waited for the pool timeout"
+    app.state.db.engine.dispose()
