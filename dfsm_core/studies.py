@@ -962,7 +962,6 @@ def _emit(progress: Progress | None, event: str, **info: Any) -> None:
 def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
                 load_cases: LoadCaseSet | None = None, fit: Mapping[str, Any] | None = None,
                 update_from: DFSM | None = None, prior_weight: float = 1e-2,
-                retry_margins: Sequence[float] = (0.01, 0.003, 0.02),
                 progress: Progress | None = None) -> tuple[DFSM, dict]:
     """Fit (or update) a DFSM on high-fidelity runs of ``evaluator``'s plant at ``point``.
 
@@ -983,9 +982,6 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
     update_from : DFSM, optional
         Re-identify from this model with :func:`~dfsm_core.identify.update_dfsm` (ridge
         pull of weight ``prior_weight``) instead of fitting from scratch.
-    retry_margins : sequence of float
-        When the stability repair of the fit fails, retry with these eigenvalue margins
-        (the margin used is reported in ``info["margin"]``).
 
     Returns
     -------
@@ -998,7 +994,7 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
     Raises
     ------
     StudyError
-        The training runs failed, or no margin gave a stable fit.
+        The training runs failed, or the fit refused them (too short, missing signals).
     """
     ev = evaluator if load_cases is None else evaluator.replace(load_cases=load_cases)
     t0 = time.perf_counter()
@@ -1008,22 +1004,17 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
         raise StudyError(f"dfsm: the high-fidelity training runs at {dict(point)} failed: {res.reason}")
     fit = dict(fit or {})
     fit.setdefault("transient", min(c.transient for c in ev.load_cases))
-    margins = [FitSpec.from_dict(dict(fit)).margin] + [m for m in retry_margins]
+    spec = FitSpec.from_dict(dict(fit))
+    margin = spec.margin
     t1 = time.perf_counter()
-    model, errors = None, []
-    for margin in dict.fromkeys(margins):
-        spec = FitSpec.from_dict({**fit, "margin": margin})
-        try:
-            model = (update_dfsm(update_from, runs, spec, prior_weight=prior_weight) if update_from is not None
-                     else fit_dfsm(runs, spec))
-            break
-        except DFSMError as exc:
-            errors.append(f"margin {margin:g}: {exc}")
-    if model is None:
-        raise StudyError(f"dfsm: fitting on {len(runs)} high-fidelity run(s) failed: " + "; ".join(errors))
+    try:  # the fit guarantees the stability margin; what remains is bad data or a bad spec
+        model = (update_dfsm(update_from, runs, spec, prior_weight=prior_weight) if update_from is not None
+                 else fit_dfsm(runs, spec))
+    except DFSMError as exc:
+        raise StudyError(f"dfsm: fitting on {len(runs)} high-fidelity run(s) failed: {exc}") from None
     fit_s = time.perf_counter() - t1
     info = {"hf_runs": len(runs), "hf_s": hf_s, "fit_s": fit_s, "result": res, "margin": margin,
-            "retries": errors, "max_real_eig_grid": float(model.report.get("max_real_eig_grid", float("nan"))),
+            "max_real_eig_grid": float(model.report.get("max_real_eig_grid", float("nan"))),
             "winds": [float(w) for w in model.winds], "updated": update_from is not None,
             "cases": len(ev.load_cases), "duration": float(max(c.duration for c in ev.load_cases))}
     if ev is not evaluator:
