@@ -10,7 +10,15 @@ run on either fidelity.
 
 :class:`DFSMPlant` makes a fitted :class:`~dfsm_core.dfsm.DFSM` a plant: exact
 discretization (matrix exponential, zero-order hold of the inputs) on a fine grid of the
-scheduling wind, blended linearly between grid points, so it stays stable at any step.
+scheduling wind (each simulation uses the grid point nearest its scheduling wind), so it
+stays stable at any step.
+
+Two loops, same results: the generic loop calls the plant and the controller once per
+step (any plant, any controller); a :class:`DFSMPlant` with a
+:class:`~dfsm_core.control.fast.FastRosco` or a
+:class:`~dfsm_core.control.rosco.RoscoController` runs in a compiled loop instead
+(:mod:`dfsm_core._kernels`), which computes the same numbers (the DFSM step, the outputs
+and FastRosco's law are the same compiled functions in both loops) without Python per step.
 """
 from __future__ import annotations
 
@@ -21,12 +29,13 @@ from typing import Callable, Mapping
 import numpy as np
 from scipy.linalg import expm
 
-from ._validation import DFSMError, DimensionError
+from . import _kernels as K
+from ._validation import DataError, DFSMError, DimensionError
 from .control.base import Commands, Controller, Measurements
 from .dfsm import DFSM
 from .timeseries import TimeSeries
 
-__all__ = ["DFSMPlant", "SimResult", "simulate", "recorded_state"]
+__all__ = ["DFSMPlant", "SimResult", "simulate", "recorded_state", "ENGINES"]
 
 
 class DFSMPlant:
@@ -47,6 +56,13 @@ class DFSMPlant:
         training operating point (or becomes negative by as much).
     gearbox_ratio : float
         Generator / rotor speed (1 for the direct-drive IEA-15), for the ``rot_speed`` output.
+
+    Notes
+    -----
+    The step, the outputs and the failure check are compiled
+    (:func:`dfsm_core._kernels.dfsm_advance`, :func:`~dfsm_core._kernels.dfsm_outputs`);
+    :func:`simulate` runs the same functions inside its compiled loops when the controller
+    allows it.
     """
 
     def __init__(self, model: DFSM, grid_step: float = 0.01, overspeed_factor: float = 3.0,
@@ -65,12 +81,17 @@ class DFSMPlant:
         self._grid = np.linspace(w[0], w[-1], n_grid) if len(w) > 1 else w.copy()
         self._mats = [model.matrices(s) for s in self._grid]
         # outputs y = [C | D | y0] @ [x; u; 1] on the grid
-        self._CDy = np.array([np.hstack([m["C"], m["D"], m["y0"][:, None]]) for m in self._mats])
+        CDy = np.array([np.hstack([m["C"], m["D"], m["y0"][:, None]]) for m in self._mats])
+        self._CDyT = np.ascontiguousarray(CDy.transpose(0, 2, 1))  # the kernels' layout: [C | D | y0]^T
         self._disc: dict[float, np.ndarray] = {}
+        self._discT: dict[float, np.ndarray] = {}
         self._gs_row = st.states.index("gen_speed") if "gen_speed" in st.states else None
         op_speed = float(np.max(np.abs(model.x_op[:, self._gs_row]))) if self._gs_row is not None else 0.0
         self._gs_limit = overspeed_factor * op_speed if op_speed > 0 else np.inf
         self.gearbox_ratio = gearbox_ratio
+        _src = {"gen_torque": 0, "pitch": 1, "wave": 2}
+        self._usrc = np.array([_src[name] for name in st.inputs[1:]], dtype=np.int64)
+        self._table = self._signal_table()
         self.x = None
 
     # ------------------------------------------------------------ helpers
@@ -86,18 +107,36 @@ class DFSMPlant:
                 Z[:n, :n], Z[:n, n:n + nu], Z[:n, -1] = m["A"], m["B"], m["c"]
                 M[g] = expm(Z * dt)[:n]
             self._disc[key] = M
+            self._discT[key] = np.ascontiguousarray(M.transpose(0, 2, 1))
         return self._disc[key]
 
-    def _nearest(self, s: np.ndarray) -> np.ndarray:
-        if len(self._grid) == 1:
-            return np.zeros(s.shape, dtype=int)
-        h = self._grid[1] - self._grid[0]
-        return np.clip(np.rint((s - self._grid[0]) / h), 0, len(self._grid) - 1).astype(int)
+    def _kernel_matrices(self, dt: float) -> np.ndarray:
+        """The discrete matrices transposed, ``(n_grid, n_x + n_u + 1, n_x)`` (kernel layout)."""
+        self._discrete(dt)
+        return self._discT[round(dt, 12)]
 
-    def _u(self, wind, wave, gen_torque, pitch) -> np.ndarray:
-        vals = {"gen_torque": gen_torque, "pitch": pitch, "wave": wave}
-        cols = [wind] + [vals[name] for name in self.model.structure.inputs[1:]]
-        return np.stack([np.asarray(c, dtype=float) for c in cols], axis=1)
+    def _grid_spec(self) -> tuple[float, float]:
+        """``(first grid wind, grid step)`` of the nearest-point lookup."""
+        g = self._grid
+        return float(g[0]), float(g[1] - g[0]) if len(g) > 1 else 1.0
+
+    def _signal_table(self) -> dict[str, tuple[int, int]]:
+        """Every output signal -> (kind, index) (``dfsm_core._kernels.K_*``), in output order."""
+        st = self.model.structure
+        table: dict[str, tuple[int, int]] = {name: (K.K_Y, i) for i, name in enumerate(st.outputs)}
+        for i, name in enumerate(st.states):
+            table.setdefault(name, (K.K_X, i))
+        table[self.wind_input] = (K.K_WIND, 0)
+        table["wave"] = (K.K_WAVE, 0)
+        table["gen_torque"] = (K.K_TQ, 0)
+        table["pitch"] = (K.K_PT, 0)
+        if "gen_speed" in table:
+            table["rot_speed"] = (K.K_ROT, 0)
+        return table
+
+    @staticmethod
+    def _vec(a, n: int) -> np.ndarray:
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), (n,)))
 
     # ------------------------------------------------------------ protocol
     def reset(self, wind, wave, *, gen_torque=None, pitch=None, x0=None, schedule=None) -> None:
@@ -134,50 +173,55 @@ class DFSMPlant:
             if x0.shape != x.shape:
                 raise DimensionError(f"x0 has shape {x0.shape}; expected {x.shape} (n, n_x)")
             x = x0.copy()
-        self.x = x
+        self.x = np.ascontiguousarray(x)
         self._cmd = (tq, pt)
         self._failed = np.zeros(n, dtype=bool)
         self.reasons = [""] * n
 
     def advance(self, dt, wind, wave, gen_torque, pitch) -> None:
         """Advance every simulation by ``dt`` [s] with inputs held (exact discretization)."""
-        M = self._discrete(dt)[self._nearest(self.s)]
-        z = np.concatenate([self.x, self._u(wind, wave, gen_torque, pitch), np.ones((self.x.shape[0], 1))], axis=1)
-        x_new = np.matmul(M, z[:, :, None])[:, :, 0]
-        if self._failed.any():
-            x_new[self._failed] = self.x[self._failed]  # failed simulations stay frozen
-        self.x = x_new
-        a = np.exp(-dt / self.model.schedule_tau)
-        self.s = a * self.s + (1 - a) * np.asarray(wind, dtype=float)
-        self._wind, self._wave = np.asarray(wind, dtype=float), np.asarray(wave, dtype=float)
-        self._cmd = (np.asarray(gen_torque, dtype=float), np.asarray(pitch, dtype=float))
-        self._check()
+        n = self.x.shape[0]
+        wind, wave = self._vec(wind, n), self._vec(wave, n)
+        tq, pt = self._vec(gen_torque, n), self._vec(pitch, n)
+        x_new = np.empty_like(self.x)
+        s_new = np.empty(n)
+        codes = np.zeros(n, dtype=np.int64)
+        g0, h = self._grid_spec()
+        a = float(np.exp(-dt / self.model.schedule_tau))
+        gs_row = -1 if self._gs_row is None else self._gs_row
+        newly = K.dfsm_advance(self.x, x_new, self._vec(self.s, n), s_new, wind, wave, tq, pt,
+                               self._kernel_matrices(dt), g0, h, a, self._usrc, self._failed, gs_row,
+                               float(self._gs_limit), codes, np.empty(self._CDyT.shape[1]))
+        self.x, self.s = x_new, s_new
+        self._wind, self._wave = wind, wave
+        self._cmd = (tq, pt)
+        if newly:
+            for j in np.flatnonzero(codes):
+                self.reasons[j] = self._reason(int(codes[j]), j)
 
-    def _check(self) -> None:
-        bad = ~np.isfinite(self.x.sum(axis=1))
-        if self._gs_row is not None:
-            gs = np.abs(self.x[:, self._gs_row])
-            bad_speed = np.isfinite(gs) & (gs > self._gs_limit)
-        else:
-            bad_speed = np.zeros_like(bad)
-        for j in np.flatnonzero((bad | bad_speed) & ~self._failed):
-            self.reasons[j] = ("state not finite" if bad[j] else
-                               f"generator speed {self.x[j, self._gs_row]:.3g} rad/s beyond {self._gs_limit:.3g} rad/s")
-        self._failed |= bad | bad_speed
+    def _reason(self, code: int, j: int) -> str:
+        if code == K.NOT_FINITE:
+            return "state not finite"
+        return f"generator speed {self.x[j, self._gs_row]:.3g} rad/s beyond {self._gs_limit:.3g} rad/s"
 
     def outputs(self) -> dict[str, np.ndarray]:
-        CDy = self._CDy[self._nearest(self.s)]
-        z = np.concatenate([self.x, self._u(self._wind, self._wave, *self._cmd), np.ones((self.x.shape[0], 1))], axis=1)
-        y = np.matmul(CDy, z[:, :, None])[:, :, 0]
-        st = self.model.structure
-        out = {name: y[:, i] for i, name in enumerate(st.outputs)}
-        for i, name in enumerate(st.states):
-            out.setdefault(name, self.x[:, i])
-        out[self.wind_input] = self._wind
-        out["wave"] = self._wave
-        out["gen_torque"], out["pitch"] = self._cmd
-        if "gen_speed" in out:
-            out["rot_speed"] = out["gen_speed"] / self.gearbox_ratio
+        n = self.x.shape[0]
+        y = np.empty((n, self._CDyT.shape[2]))
+        g0, h = self._grid_spec()
+        tq, pt = self._vec(self._cmd[0], n), self._vec(self._cmd[1], n)
+        K.dfsm_outputs(self.x, y, self._vec(self.s, n), self._vec(self._wind, n), self._vec(self._wave, n),
+                       tq, pt, self._CDyT, g0, h, self._usrc, np.empty(self._CDyT.shape[1]))
+        values = {K.K_WIND: self._wind, K.K_WAVE: self._wave, K.K_TQ: self._cmd[0], K.K_PT: self._cmd[1]}
+        out: dict[str, np.ndarray] = {}
+        for name, (kind, i) in self._table.items():
+            if kind == K.K_Y:
+                out[name] = y[:, i]
+            elif kind == K.K_X:
+                out[name] = self.x[:, i]
+            elif kind == K.K_ROT:
+                out[name] = out["gen_speed"] / self.gearbox_ratio
+            else:
+                out[name] = values[kind]
         return out
 
     def failed(self) -> np.ndarray:
@@ -200,6 +244,9 @@ class SimResult:
         Time of failure [s] (NaN for the others).
     wall_s : float
         Wall-clock time of the loop [s].
+    engine : str
+        Which loop ran: ``"generic"``, or the compiled ``"fast"`` (DFSM plant + FastRosco)
+        or ``"discon"`` (DFSM plant + compiled ROSCO).
     """
 
     time: np.ndarray
@@ -209,6 +256,7 @@ class SimResult:
     failed_at: np.ndarray
     wall_s: float
     meta: dict = field(default_factory=dict)
+    engine: str = "generic"
 
     @property
     def n(self) -> int:
@@ -235,10 +283,15 @@ def _as_batch(name: str, a, n: int | None, n_t: int | None) -> np.ndarray:
     return a
 
 
+#: Values of ``simulate(engine=...)``.
+ENGINES: tuple[str, ...] = ("auto", "generic")
+
+
 def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: float, *,
              t0: float = 0.0, init: Mapping[str, np.ndarray] | None = None,
              record: tuple[str, ...] | None = None,
-             progress: Callable[[float], None] | None = None) -> SimResult:
+             progress: Callable[[float], None] | None = None,
+             engine: str = "auto") -> SimResult:
     """Simulate ``n`` closed loops over the environment time series.
 
     Parameters
@@ -261,19 +314,29 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
         Signals to record (default: every plant output).
     progress : callable, optional
         Called with the fraction done every ~5 %.
+    engine : {"auto", "generic"}
+        ``"auto"``: a :class:`DFSMPlant` with a :class:`~dfsm_core.control.fast.FastRosco`
+        or a :class:`~dfsm_core.control.rosco.RoscoController` runs in a compiled loop
+        (:mod:`dfsm_core._kernels`: no Python per step; the same arithmetic, so the same
+        results as the generic loop); every other combination runs the generic loop, which
+        calls ``plant.advance``, ``plant.outputs`` and ``controller.step`` per step.
+        ``"generic"`` always runs the generic loop.
 
     Returns
     -------
     SimResult
     """
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}; got {engine!r}")
     if "wind" not in env:
         raise DFSMError("environment: missing signal 'wind'")
     n_t = np.asarray(env["wind"]).shape[-1]
     wind = _as_batch("wind", env["wind"], None, n_t)
     n = max(wind.shape[0], getattr(controller, "n", 1))
-    sig = {k: np.broadcast_to(_as_batch(k, v, n, n_t), (n, n_t)) for k, v in env.items()}
-    sig["wind"] = np.broadcast_to(wind, (n, n_t))
-    sig.setdefault("wave", np.zeros((n, n_t)))
+    rows = {k: _as_batch(k, v, n, n_t) for k, v in env.items()}  # (1 or n, n_t)
+    rows["wind"] = wind
+    rows.setdefault("wave", np.zeros((1, n_t)))
+    sig = {k: np.broadcast_to(v, (n, n_t)) for k, v in rows.items()}
     plant_wind_name = getattr(plant, "wind_input", "wind")
     if plant_wind_name not in sig:
         raise DFSMError(f"environment: the plant is driven by {plant_wind_name!r}, which is missing")
@@ -282,7 +345,8 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
     plant.reset(pw[:, 0], wave[:, 0], **init)
     out = dict(plant.outputs())
     names = record or tuple(out)
-    rec = {k: np.empty((n, n_t)) for k in names}
+    rec_block = np.empty((len(names), n, n_t))
+    rec = {k: rec_block[j] for j, k in enumerate(names)}
     time = t0 + dt * np.arange(n_t)
     failed_at = np.full(n, np.nan)
 
@@ -296,32 +360,149 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
             rec[name][:, k] = o[name]
 
     store(0, out)
-    last_good = {k: np.array(v, dtype=float, copy=True) for k, v in out.items()}
     cmd: Commands = controller.reset(measurements(0, out))
     t_wall = _time.perf_counter()
     every = max(1, n_t // 20)
-    for k in range(n_t - 1):
-        plant.advance(dt, pw[:, k], wave[:, k], cmd.gen_torque, cmd.pitch)
-        out = plant.outputs()
-        failed = plant.failed()
-        newly = failed & np.isnan(failed_at)
-        if newly.any():
-            failed_at[newly] = time[k + 1]
-        if failed.any():  # the controller sees the failed ones' last good values
-            out = {name: np.where(failed, last_good[name], v) if name in last_good else v for name, v in out.items()}
-        for name in last_good:
-            last_good[name] = np.asarray(out[name], dtype=float)
-        store(k + 1, out)
-        cmd = controller.step(measurements(k + 1, out))
-        if progress and (k + 1) % every == 0:
-            progress((k + 1) / (n_t - 1))
+    fused = _fused_kind(plant, controller, engine, n)
+    if fused is not None:
+        _run_fused(fused, plant, controller, out, names, rec_block, time, cmd,
+                   tuple(rows[k] for k in (plant_wind_name, "wave", "wind")), dt, failed_at, progress, every)
+    else:
+        last_good = {k: np.array(v, dtype=float, copy=True) for k, v in out.items()}
+        for k in range(n_t - 1):
+            plant.advance(dt, pw[:, k], wave[:, k], cmd.gen_torque, cmd.pitch)
+            out = plant.outputs()
+            failed = plant.failed()
+            newly = failed & np.isnan(failed_at)
+            if newly.any():
+                failed_at[newly] = time[k + 1]
+            if failed.any():  # the controller sees the failed ones' last good values
+                out = {name: np.where(failed, last_good[name], v) if name in last_good else v
+                       for name, v in out.items()}
+            for name in last_good:
+                last_good[name] = np.asarray(out[name], dtype=float)
+            store(k + 1, out)
+            cmd = controller.step(measurements(k + 1, out))
+            if progress and (k + 1) % every == 0:
+                progress((k + 1) / (n_t - 1))
     wall = _time.perf_counter() - t_wall
     failed = plant.failed()
     reasons = list(getattr(plant, "reasons", [""] * n))
     for i in np.flatnonzero(failed):
         for name in names:
             rec[name][i, np.searchsorted(time, failed_at[i]):] = np.nan
-    return SimResult(time, rec, failed, reasons, failed_at, wall)
+    return SimResult(time, rec, failed, reasons, failed_at, wall, engine=fused or "generic")
+
+
+# --------------------------------------------------------------------------- compiled loops
+
+def _fused_kind(plant, controller, engine: str, n: int) -> str | None:
+    """Which compiled loop runs ``plant`` with ``controller`` (``None``: the generic loop)."""
+    if engine != "auto" or not isinstance(plant, DFSMPlant) or plant.x is None or plant.x.shape[0] != n:
+        return None
+    if any(getattr(type(plant), m) is not getattr(DFSMPlant, m) for m in ("advance", "outputs", "reset")):
+        return None  # a subclass that changes the plant's arithmetic
+    if "gen_speed" not in plant._table:
+        return None  # no measurements: the generic loop reports it
+    from .control.fast import FastRosco
+    from .control.rosco import RoscoController
+
+    if isinstance(controller, FastRosco) and controller.n == n and controller._kd is not None \
+            and all(getattr(type(controller), m) is getattr(FastRosco, m) for m in ("step", "_update", "_inputs")):
+        return "fast"
+    if isinstance(controller, RoscoController) and controller.n == n \
+            and all(getattr(type(controller), m) is getattr(RoscoController, m) for m in ("step", "_fill", "_call")):
+        return "discon"
+    return None
+
+
+def _run_fused(kind: str, plant: DFSMPlant, controller, out: Mapping[str, np.ndarray], names, rec_block,
+               time: np.ndarray, cmd: Commands, env_rows, dt: float, failed_at: np.ndarray,
+               progress, every: int) -> None:
+    """Steps 1 .. n_t - 1 of :func:`simulate` in a compiled loop (after the resets and step 0).
+
+    Same order and arithmetic as the generic loop: advance with the held commands, check,
+    outputs, record, measure (a failed member's last good values), control. The state of
+    plant and controller afterwards is what the generic loop leaves.
+    """
+    n, n_t = plant.x.shape[0], time.size
+    table = plant._table
+    order = list(table)
+    kinds = np.array([table[k][0] for k in order], dtype=np.int64)
+    idxs = np.array([table[k][1] for k in order], dtype=np.int64)
+    gs_kind, gs_idx = table["gen_speed"]
+    rec_sig = np.array([order.index(name) for name in names], dtype=np.int64)
+    meas_sig = np.array([order.index(name) if name in table else -1 for name in K.MEAS_SIGNALS], dtype=np.int64)
+    msig = np.zeros((n, len(K.MEAS_SIGNALS)))
+    for j, name in enumerate(K.MEAS_SIGNALS):
+        if name in out:
+            msig[:, j] = out[name]
+    X = np.array(plant.x, dtype=float, order="C")
+    S_plant = np.array(np.broadcast_to(plant.s, (n,)), dtype=float)
+    CMD = np.empty((n, 4))
+    CMD[:, 0], CMD[:, 1] = cmd.gen_torque, cmd.pitch
+    CMD[:, 2], CMD[:, 3] = plant._cmd
+    failed = plant._failed.copy()
+    fail_k = np.full(n, -1, dtype=np.int64)
+    codes = np.zeros(n, dtype=np.int64)
+    err = np.full(n, -1, dtype=np.int64)
+    pw, wave, hw = (np.ascontiguousarray(r, dtype=float) for r in env_rows)
+    g0, h = plant._grid_spec()
+    a = float(np.exp(-dt / plant.model.schedule_tau))
+    gs_row = -1 if plant._gs_row is None else plant._gs_row
+    plant_args = (plant._kernel_matrices(dt), plant._CDyT, g0, h, a, plant._usrc, gs_row, float(plant._gs_limit),
+                  kinds, idxs, gs_kind, gs_idx, float(plant.gearbox_ratio), rec_sig, meas_sig, rec_block,
+                  np.empty(plant._CDyT.shape[1]), np.empty((1, plant._CDyT.shape[2])))
+    state = (X, S_plant, CMD, msig, failed, fail_k, codes, err)
+    bounds = list(range(every, n_t - 1, every)) + [n_t - 1] if progress else [n_t - 1]
+    k0 = 0
+    if kind == "fast":
+        kd = controller._kd
+        for k1 in bounds:
+            K.run_dfsm_fast(k0, k1, time, pw, wave, hw, *state, *plant_args, *kd)
+            if (err >= 0).any():
+                break
+            if progress and k1 % every == 0:
+                progress(k1 / (n_t - 1))
+            k0 = k1
+        controller._has_sig = True
+    else:
+        targets = [(K.DisconFunction(fn), args) for fn, args in controller._entry_points()]
+        counts = np.zeros((n, 3), dtype=np.int64)
+        counts[:, 2] = -1
+        try:
+            for k1 in bounds:
+                for i, (fn, args) in enumerate(targets):
+                    K.run_dfsm_discon(fn, args, i, k0, k1, time, float(controller.dt), pw, wave, hw, *state,
+                                      controller._azimuth, controller._swap, controller._fail, counts[i],
+                                      *plant_args)
+                    if counts[i, 2] >= 0:
+                        controller._raise_failure(i, 1)
+                    if err[i] >= 0:
+                        break
+                if (err >= 0).any():
+                    break
+                if progress and k1 % every == 0:
+                    progress(k1 / (n_t - 1))
+                k0 = k1
+        finally:
+            controller.calls += int(counts[:, 0].sum())
+            controller._log_warnings(counts[:, 1])
+    bad = np.flatnonzero(err >= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise DataError(f"measurements are not finite for simulation {i} of {n} at t = {time[err[i]]:.6g} s")
+    # the plant as the generic loop leaves it
+    last = n_t - 2
+    if last >= 0:
+        plant.x, plant.s = X, S_plant
+        plant._wind = np.ascontiguousarray(np.broadcast_to(pw[:, last], (n,)))
+        plant._wave = np.ascontiguousarray(np.broadcast_to(wave[:, last], (n,)))
+        plant._cmd = (CMD[:, 2].copy(), CMD[:, 3].copy())
+    for i in np.flatnonzero(failed & ~plant._failed):
+        failed_at[i] = time[fail_k[i]]
+        plant.reasons[i] = plant._reason(int(codes[i]), int(i))
+    plant._failed = failed
 
 
 def recorded_state(model: DFSM, ts: TimeSeries, k: int = 0) -> np.ndarray:

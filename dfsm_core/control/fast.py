@@ -1,14 +1,21 @@
-"""A vectorized NumPy re-implementation of the ROSCO controller (collective pitch and torque).
+"""A compiled, batched re-implementation of the ROSCO controller (collective pitch and torque).
 
 :class:`FastRosco` reads the same ``DISCON.IN`` as the compiled library
 (:class:`~dfsm_core.control.rosco.RoscoController`) and reproduces, for ``n`` simulations at
-once and without a Python loop over them, the signal chain ROSCO 2.10 runs at every call
+once, the signal chain ROSCO 2.10 runs at every call
 (``DISCON.F90``): ``ReadAvrSWAP`` -> ``SetParameters`` (first call) ->
 ``PreFilterMeasuredSignals`` -> ``WindSpeedEstimator`` -> ``PowerControlSetpoints`` ->
 ``ComputeVariablesSetpoints`` -> ``StateMachine`` -> ``SetpointSmoother`` ->
 ``VariableSpeedControl`` -> ``PitchControl``. The order matters: several blocks use values
 of the previous call (setpoint-smoother shift, minimum pitch, filtered wind speed), and
 these one-step delays are kept.
+
+The per-call arithmetic is one numba-compiled function,
+:func:`dfsm_core._kernels.rosco_member` (one member; :func:`~dfsm_core._kernels.rosco_step`
+loops over the batch). This module parses and checks the parameters, discretizes the
+blocks (their coefficients) and packs both into the arrays the kernel reads; the
+closed-loop engine (:func:`dfsm_core.simulate.simulate`) calls the same kernel inside its
+compiled loop for a :class:`~dfsm_core.simulate.DFSMPlant`.
 
 Discretizations (all Tustin/bilinear, as in ROSCO's ``Filters.f90``; ``T = dt``, ``K = 2/T``):
 
@@ -38,15 +45,15 @@ torque by up to ~2 % of rated for some seconds. FastRosco has no such round-off 
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from .. import _kernels as K
 from .._validation import DataError, DFSMError, DimensionError
 from ..turbine import RotorPerformance, read_rotor_performance
 from .base import Commands, Measurements
@@ -56,10 +63,6 @@ __all__ = ["FastRosco", "FastRoscoError", "WIND_ESTIMATORS"]
 
 #: Accepted values of ``FastRosco(wind_estimator=...)``.
 WIND_ESTIMATORS: tuple[str, ...] = ("discon", "measured")
-
-_PI = math.pi
-_EPS = float(np.finfo(float).eps)
-_NO_GUARD = contextlib.nullcontext()
 
 # modes that change pitch or torque and are not implemented: (parameter, allowed values)
 _UNSUPPORTED: tuple[tuple[str, tuple[int, ...], str], ...] = (
@@ -85,45 +88,42 @@ class FastRoscoError(DFSMError):
 
 
 # --------------------------------------------------------------------------- blocks
+# The blocks only hold their discretized coefficients; the arithmetic (and every state) is
+# in the compiled control law, dfsm_core._kernels.rosco_member.
+
+def _coefficient_rows(values, n: int) -> np.ndarray:
+    """Coefficients as rows of 6: one row if they are scalars, one per member if any is an array."""
+    arrs = [np.asarray(v, dtype=float) for v in values]
+    rows = 1 if all(a.size == 1 for a in arrs) else n
+    out = np.zeros((rows, 6))
+    for j, a in enumerate(arrs):
+        out[:, j] = np.broadcast_to(a.ravel() if a.size > 1 else a.reshape(()), (rows,))
+    return out
+
 
 class _LPF1:
-    """1st-order low-pass ``w/(s + w)`` (ROSCO ``LPFilter``), state per batch member."""
+    """1st-order low-pass ``w/(s + w)`` (ROSCO ``LPFilter``): ``(1/(2 + wT), wT - 2, wT)``."""
 
-    __slots__ = ("_c", "_a0", "_b", "x", "y")
+    __slots__ = ("_c", "_a0", "_b")
 
-    def __init__(self, dt: float, wc: float, n) -> None:
+    def __init__(self, dt: float, wc, n=None) -> None:
         self._c = 1.0 / (2.0 + wc * dt)
         self._a0 = wc * dt - 2.0
         self._b = wc * dt
-        self.x = np.zeros(n)
-        self.y = np.zeros(n)
 
-    def init(self, v: np.ndarray) -> None:
-        self.x = v
-        self.y = v
-
-    def init_where(self, mask: np.ndarray, v: np.ndarray) -> None:
-        self.x = np.where(mask, v, self.x)
-        self.y = np.where(mask, v, self.y)
-
-    def __call__(self, u: np.ndarray) -> np.ndarray:
-        y = self._c * (-self._a0 * self.y + self._b * u + self._b * self.x)
-        self.x = u
-        self.y = y
-        return y
-
-    def step(self, u: np.ndarray, first: bool) -> np.ndarray:
-        if first:
-            self.init(u)
-        return self(u)
+    def coefficients(self, n: int = 1) -> np.ndarray:
+        return _coefficient_rows((self._c, self._a0, self._b), n)
 
 
 class _LPF2:
-    """2nd-order low-pass ``w^2/(s^2 + 2 z w s + w^2)`` (ROSCO ``SecLPFilter``)."""
+    """2nd-order low-pass ``w^2/(s^2 + 2 z w s + w^2)`` (ROSCO ``SecLPFilter``).
 
-    __slots__ = ("_c", "_a1", "_a0", "_b2", "_b1", "_b0", "x1", "x2", "y1", "y2")
+    ``wc`` and ``zeta`` may be arrays of shape ``(n,)`` (one filter per member).
+    """
 
-    def __init__(self, dt: float, wc: float, zeta: float, n) -> None:
+    __slots__ = ("_c", "_a1", "_a0", "_b2", "_b1", "_b0")
+
+    def __init__(self, dt: float, wc, zeta, n=None) -> None:
         d2w2 = dt**2 * wc**2
         a2 = d2w2 + 4.0 + 4.0 * zeta * wc * dt
         self._c = 1.0 / a2
@@ -132,58 +132,31 @@ class _LPF2:
         self._b2 = d2w2
         self._b1 = 2.0 * d2w2
         self._b0 = d2w2
-        self.x1 = self.x2 = self.y1 = self.y2 = np.zeros(n)
 
-    def init(self, v: np.ndarray) -> None:
-        self.x1 = self.x2 = self.y1 = self.y2 = v
-
-    def __call__(self, u: np.ndarray) -> np.ndarray:
-        y = self._c * (self._b2 * u + self._b1 * self.x1 + self._b0 * self.x2
-                       - self._a1 * self.y1 - self._a0 * self.y2)
-        self.x2 = self.x1
-        self.x1 = u
-        self.y2 = self.y1
-        self.y1 = y
-        return y
-
-    def step(self, u: np.ndarray, first: bool) -> np.ndarray:
-        if first:
-            self.init(u)
-        return self(u)
+    def coefficients(self, n: int = 1) -> np.ndarray:
+        return _coefficient_rows((self._c, self._a1, self._a0, self._b2, self._b1, self._b0), n)
 
 
 class _HPF:
-    """1st-order high-pass ``s/(s + w)`` (ROSCO ``HPFilter``)."""
+    """1st-order high-pass ``s/(s + w)`` (ROSCO ``HPFilter``): ``(K/(w + K), (w - K)/(w + K))``."""
 
-    __slots__ = ("_k", "_c", "x", "y")
+    __slots__ = ("_k", "_c")
 
-    def __init__(self, dt: float, wc: float, n: int) -> None:
+    def __init__(self, dt: float, wc: float, n=None) -> None:
         k = 2.0 / dt
         self._k = k / (wc + k)
         self._c = (wc - k) / (wc + k)
-        self.x = self.y = np.zeros(n)
 
-    def init(self, v: np.ndarray) -> None:
-        self.x = self.y = v
-
-    def __call__(self, u: np.ndarray) -> np.ndarray:
-        y = self._k * u - self._k * self.x - self._c * self.y
-        self.x = u
-        self.y = y
-        return y
-
-    def step(self, u: np.ndarray, first: bool) -> np.ndarray:
-        if first:
-            self.init(u)
-        return self(u)
+    def coefficients(self, n: int = 1) -> np.ndarray:
+        return _coefficient_rows((self._k, self._c), n)
 
 
 class _Notch:
     """Notch ``(s^2 + 2 w bn s + w^2)/(s^2 + 2 w bd s + w^2)`` (ROSCO ``NotchFilter``)."""
 
-    __slots__ = ("_b2", "_b1", "_b0", "_a1", "_a0", "x1", "x2", "y1", "y2")
+    __slots__ = ("_b2", "_b1", "_b0", "_a1", "_a0")
 
-    def __init__(self, dt: float, w: float, beta_num: float, beta_den: float, n: int) -> None:
+    def __init__(self, dt: float, w: float, beta_num: float, beta_den: float, n=None) -> None:
         k = 2.0 / dt
         den = k**2 + 2.0 * w * beta_den * k + w**2
         self._b2 = (k**2 + 2.0 * w * beta_num * k + w**2) / den
@@ -191,109 +164,57 @@ class _Notch:
         self._b0 = (k**2 - 2.0 * w * beta_num * k + w**2) / den
         self._a1 = (2.0 * w**2 - 2.0 * k**2) / den
         self._a0 = (k**2 - 2.0 * w * beta_den * k + w**2) / den
-        self.x1 = self.x2 = self.y1 = self.y2 = np.zeros(n)
 
-    def init(self, v: np.ndarray) -> None:
-        self.x1 = self.x2 = self.y1 = self.y2 = v
-
-    def __call__(self, u: np.ndarray) -> np.ndarray:
-        y = (self._b2 * u + self._b1 * self.x1 + self._b0 * self.x2
-             - self._a1 * self.y1 - self._a0 * self.y2)
-        self.x2 = self.x1
-        self.x1 = u
-        self.y2 = self.y1
-        self.y1 = y
-        return y
-
-    def step(self, u: np.ndarray, first: bool) -> np.ndarray:
-        if first:
-            self.init(u)
-        return self(u)
+    def coefficients(self, n: int = 1) -> np.ndarray:
+        return _coefficient_rows((self._b2, self._b1, self._b0, self._a1, self._a0), n)
 
 
-def _sat(x, lo, hi):
-    """ROSCO ``saturate``: ``min(max(x, lo), hi)`` (``hi`` wins if the limits cross)."""
-    return np.minimum(np.maximum(x, lo), hi)
+class _PitchSchedule:
+    """The pitch PI's gain schedule: ``angles`` (n_gs,), ``kp`` and ``ki`` (1 or n, n_gs).
 
-
-class _PIController:
-    """PI controller with integrator and output clamped to ``[lo, hi]`` (ROSCO ``PIController``)."""
-
-    __slots__ = ("_dt", "i")
-
-    def __init__(self, dt: float, n: int) -> None:
-        self._dt = dt
-        self.i = np.zeros(n)
-
-    def step(self, err, kp, ki, lo, hi, i0, first: bool) -> np.ndarray:
-        if first:
-            self.i = np.broadcast_to(np.asarray(i0, dtype=float), err.shape).copy()
-            return self.i
-        i = _sat(self.i + self._dt * ki * err, lo, hi)
-        self.i = i
-        return _sat(kp * err + i, lo, hi)
-
-
-class _RateLimit:
-    """Rate limiter (ROSCO ``ratelimit``); on the first call it returns its reset value.
-
-    Where the rate is within the limits the input is passed exactly: ROSCO's
-    ``y1 + ((u - y1)/dt) dt`` can leave a round-off residue (~1e-21 rad) below ``PC_MinPit``,
-    which restarts its wind speed estimator for a call.
+    The packing reads these three attributes of ``FastRosco._pi_pc``, so a subclass may put
+    an object with per-member tables (``kp``, ``ki`` of shape ``(n, n_gs)``) there.
     """
 
-    __slots__ = ("_dt", "last")
+    __slots__ = ("angles", "kp", "ki")
 
-    def __init__(self, dt: float, n: int) -> None:
-        self._dt = dt
-        self.last = np.zeros(n)
-
-    def step(self, u, lo: float, hi: float, first: bool, reset_value=None) -> np.ndarray:
-        if first:
-            self.last = u if reset_value is None else reset_value
-            return self.last
-        rate = (u - self.last) / self._dt
-        sat = _sat(rate, lo, hi)
-        # an unsaturated input passes exactly (ROSCO's last + rate*dt leaves round-off there)
-        y = np.where(sat == rate, u, self.last + sat * self._dt)
-        self.last = y
-        return y
+    def __init__(self, angles, kp, ki) -> None:
+        self.angles = np.asarray(angles, dtype=float)
+        self.kp = np.atleast_2d(np.asarray(kp, dtype=float))
+        self.ki = np.atleast_2d(np.asarray(ki, dtype=float))
 
 
 class _CpTable:
-    """Clamped bilinear lookup of ``Cp(tsr, pitch)`` (ROSCO ``interp2d``), vectorized."""
+    """The rotor's ``Cp(tsr, pitch)`` table in the layout of the compiled clamped bilinear lookup."""
 
-    __slots__ = ("pitch", "tsr", "_flat", "_dflat", "_np", "max_pitch")
+    __slots__ = ("pitch", "tsr", "_flat", "_dflat", "max_pitch")
 
     def __init__(self, rotor: RotorPerformance) -> None:
-        self.pitch = np.asarray(rotor.pitch, dtype=float)
-        self.tsr = np.asarray(rotor.tsr, dtype=float)
+        self.pitch = np.ascontiguousarray(rotor.pitch, dtype=float)
+        self.tsr = np.ascontiguousarray(rotor.tsr, dtype=float)
         cp = np.asarray(rotor.cp, dtype=float)          # (n_tsr, n_pitch)
         if self.pitch.size < 2 or self.tsr.size < 2 or np.any(np.diff(self.pitch) <= 0) \
                 or np.any(np.diff(self.tsr) <= 0):
             raise DataError(f"{rotor.source}: rotor table axes must be strictly increasing, >= 2 points")
-        self._np = self.pitch.size
-        self._flat = cp.ravel()
+        self._flat = np.ascontiguousarray(cp.ravel())
         # Cp rows interpolated along pitch need T[i, j] and T[i, j+1] - T[i, j]
-        self._dflat = np.concatenate([np.diff(cp, axis=1), np.zeros((cp.shape[0], 1))], axis=1).ravel()
+        self._dflat = np.ascontiguousarray(
+            np.concatenate([np.diff(cp, axis=1), np.zeros((cp.shape[0], 1))], axis=1).ravel())
         self.max_pitch = float(self.pitch[-1])
 
-    def __call__(self, pitch: np.ndarray, tsr: np.ndarray) -> np.ndarray:
-        """Cp at ``pitch`` [rad], shape (n,), and ``tsr``, shape (n,) or (k, n)."""
-        xg, yg = self.pitch, self.tsr
-        xq = np.minimum(np.maximum(pitch, xg[0]), xg[-1])
-        j = np.minimum(np.searchsorted(xg, xq, side="right") - 1, xg.size - 2)
-        x0 = xg[j]
-        wx = (xq - x0) / (xg[j + 1] - x0)
-        yq = np.minimum(np.maximum(tsr, yg[0]), yg[-1])
-        i = np.minimum(np.searchsorted(yg, yq, side="right") - 1, yg.size - 2)
-        y0 = yg[i]
-        wy = (yq - y0) / (yg[i + 1] - y0)
-        k = i * self._np + j
-        lo = self._flat[k] + wx * self._dflat[k]
-        k = k + self._np
-        hi = self._flat[k] + wx * self._dflat[k]
-        return lo + wy * (hi - lo)
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Pitch axis, TSR axis, values (flattened (n_tsr, n_pitch)) and differences along pitch."""
+        return self.pitch, self.tsr, self._flat, self._dflat
+
+
+class _KernelData(NamedTuple):
+    """Everything the compiled control law reads and updates (layout in dfsm_core._kernels)."""
+
+    P: np.ndarray      # float parameters (P_*)
+    MI: np.ndarray     # modes and layout (M_*)
+    FC: np.ndarray     # coefficients, rows of 6: filters (F_*), notches, floating low-pass (1 or n)
+    TB: np.ndarray     # tables, one per row (zero-padded; lengths in MI)
+    S: np.ndarray      # state of each member, then its notch states and internal signals
 
 
 # --------------------------------------------------------------------------- parameters
@@ -562,11 +483,11 @@ def _load_params(d: DisconFile, strict: bool) -> SimpleNamespace:
 # --------------------------------------------------------------------------- controller
 
 class FastRosco:
-    """Vectorized ROSCO-compatible collective-pitch and torque controller for ``n`` simulations.
+    """Batched ROSCO-compatible collective-pitch and torque controller for ``n`` simulations.
 
-    Implements :class:`dfsm_core.control.base.Controller`: every state is an array of shape
-    ``(n,)`` and one :meth:`step` advances all ``n`` controllers with NumPy array operations
-    (no loop over the batch). Member ``i`` of a batch computes exactly what a controller
+    Implements :class:`dfsm_core.control.base.Controller`: one :meth:`step` advances all
+    ``n`` controllers in one call of the compiled control law (a loop over the batch in
+    machine code, see the module docstring). Member ``i`` of a batch computes exactly what a controller
     with ``n = 1`` computes on the same measurements. It reads the ROSCO 2.10 ``DISCON.IN``
     and follows the compiled library's call sequence and one-step delays (see the module
     docstring), so on the IEA-15 UMaineSemi file it reproduces
@@ -628,9 +549,12 @@ class FastRosco:
     the electrical power (setpoint smoother, ``VS_ControlMode = 3``). ``gen_torque`` and
     ``rot_speed`` enter as in ROSCO (``rot_speed`` only through the wind speed estimator).
 
-    Cost: about 0.2 ms per :meth:`step` for ``n = 1`` and 2-3 us per member at ``n = 100``
-    (one core); the compiled library costs about 15 us per member, so FastRosco pays off
-    from ``n`` of about 15.
+    Cost (one core): about 6 us per :meth:`step` for ``n = 1`` (mostly Python: the
+    measurements, the call) and 0.15-0.25 us per member at ``n = 100``; inside the engine's
+    compiled loop (:func:`dfsm_core.simulate.simulate` with a
+    :class:`~dfsm_core.simulate.DFSMPlant`) about 0.15 us per member and step. The compiled
+    library costs about 5 us per call. The first use compiles the law (numba, cached on
+    disk; see :mod:`dfsm_core._kernels`).
 
     Parameters
     ----------
@@ -730,22 +654,21 @@ class FastRosco:
 
     # ------------------------------------------------------------------ construction
     def _build(self) -> None:
+        """Blocks (coefficients) and a fresh state: what :meth:`reset` starts from."""
         c, dt, n = self.params, self.dt, self.n
-        # generator and rotor speed share one filter object on a (2, n) stack
         if c.F_LPFType == 1:
-            self._f_speed = _LPF1(dt, c.F_LPFCornerFreq, (2, n))
+            self._f_speed = _LPF1(dt, c.F_LPFCornerFreq, n)
         else:
-            self._f_speed = _LPF2(dt, c.F_LPFCornerFreq, c.F_LPFDamping, (2, n))
+            self._f_speed = _LPF2(dt, c.F_LPFCornerFreq, c.F_LPFDamping, n)
         self._f_gen_notch = [_Notch(dt, w, bn, bd, n) for w, bn, bd in c.gen_notches]
+        self._f_fl_notch = []
         if c.Fl_Mode > 0:
             wl, zl = float(c.F_FlCornerFreq[0]), float(c.F_FlCornerFreq[1])
             self._f_fl_lp = _LPF2(dt, wl, zl, n)
             self._f_fl_hp = _HPF(dt, c.F_FlHighPassFreq, n)
             self._f_fl_notch = [_Notch(dt, w, bn, bd, n) for w, bn, bd in c.twr_notches]
-            self._pi_fl = _PIController(dt, n)
         if c.TD_Mode > 0:
             self._f_fa_hp = _HPF(dt, c.FA_HPFCornerFreq, n)
-            self._pi_fa = _PIController(dt, n)
         self._f_we = _LPF1(dt, c.F_WECornerFreq, n)                 # WE_Vw_F
         self._f_hub = _LPF1(dt, c.F_WECornerFreq / 10.0, n)         # HorWindV_F
         self._f_tq = _LPF2(dt, c.F_LPFCornerFreq, 0.7, n)           # VS_LastGenTrqF
@@ -756,18 +679,98 @@ class FastRosco:
             self._f_prc = _LPF1(dt, c.PRC_LPF_Freq, n)
         if c.SS_Mode == 1:
             self._f_ss = _LPF1(dt, c.F_SSCornerFreq, n)
-        self._pi_vs = _PIController(dt, n)
-        self._pi_vs_br = _PIController(dt, n)
-        self._pi_pc = _PIController(dt, n)
-        self._rl_tq = _RateLimit(dt, n)
-        self._rl_pct = _RateLimit(dt, n)
-        self._rl_pit = _RateLimit(dt, n)
-        self._rl_act = _RateLimit(dt, n)
         if c.PA_Mode == 1:
             self._f_pa = _LPF1(dt, c.PA_CornerFreq, n)
         elif c.PA_Mode == 2:
             self._f_pa = _LPF2(dt, c.PA_CornerFreq, c.PA_Damping, n)
-        self._sig: dict[str, np.ndarray] = {}
+        self._pi_pc = _PitchSchedule(c.PC_GS_angles, c.PC_GS_KP, c.PC_GS_KI)
+        self._kd: _KernelData | None = None
+        self._has_sig = False
+
+    def _pack(self) -> _KernelData:
+        """The arrays of the compiled control law, from the parameters and the blocks."""
+        c, n = self.params, self.n
+        P = np.zeros(K.N_PARAMS)
+        for idx, value in (
+            (K.P_DT, self.dt), (K.P_PC_REFSPD, c.PC_RefSpd), (K.P_PRC_R_SPEED, c.PRC_R_Speed),
+            (K.P_PRC_R_TORQUE, c.PRC_R_Torque), (K.P_PRC_R_PITCH, c.PRC_R_Pitch),
+            (K.P_PRC_MIN_PITCH, c.PRC_Min_Pitch), (K.P_VS_TSROPT, c.VS_TSRopt), (K.P_WE_R, c.WE_BladeRadius),
+            (K.P_WE_G, c.WE_GearboxRatio), (K.P_VS_GENEFF, c.VS_GenEff), (K.P_VS_RGN2K, c.VS_Rgn2K),
+            (K.P_VS_REFSPD, c.VS_RefSpd), (K.P_VS_MINOMSPD, c.VS_MinOMSpd), (K.P_PC_SWITCH, c.PC_Switch),
+            (K.P_VS_MAXOMTQ, c.VS_MaxOMTq), (K.P_VS_MINOMTQ, c.VS_MinOMTq), (K.P_SS_VSGAIN, c.SS_VSGain),
+            (K.P_SS_PCGAIN, c.SS_PCGain), (K.P_VS_RTPWR, c.VS_RtPwr), (K.P_VS_MAXTQ, c.VS_MaxTq),
+            (K.P_VS_RTTQ, c.VS_RtTq), (K.P_VS_KP, c.VS_KP), (K.P_VS_KI, c.VS_KI), (K.P_VS_MINTQ, c.VS_MinTq),
+            (K.P_VS_ARSATTQ, c.VS_ArSatTq), (K.P_VS_MAXRAT, c.VS_MaxRat), (K.P_PC_MAXPIT, c.PC_MaxPit),
+            (K.P_PC_MINPIT, c.PC_MinPit), (K.P_PC_MINRAT, c.PC_MinRat), (K.P_PC_MAXRAT, c.PC_MaxRat),
+            (K.P_PC_FINEPIT, c.PC_FinePit), (K.P_FA_KI, getattr(c, "FA_KI", 0.0)),
+            (K.P_FA_INTSAT, getattr(c, "FA_IntSat", 0.0)), (K.P_WE_GAMMA, c.WE_Gamma), (K.P_WE_JTOT, c.WE_Jtot),
+            (K.P_WE_RHO, c.WE_RhoAir), (K.P_MAX_OP_PITCH, self._max_op_pitch),
+        ):
+            P[idx] = value
+        fl_u = np.atleast_1d(np.asarray(c.Fl_U, dtype=float))
+        MI = np.zeros(K.N_MODES, dtype=np.int64)
+        for idx, value in (
+            (K.M_LPF_TYPE, c.F_LPFType), (K.M_VS, c.VS_ControlMode), (K.M_VS_CONSTPWR, c.VS_ConstPower),
+            (K.M_PC, c.PC_ControlMode), (K.M_SS, c.SS_Mode), (K.M_PRC, c.PRC_Mode), (K.M_WE, c.WE_Mode),
+            (K.M_PS, c.PS_Mode), (K.M_FL, c.Fl_Mode), (K.M_TD, c.TD_Mode), (K.M_PA, c.PA_Mode),
+            (K.M_MEASURED, int(self._measured_wind)), (K.M_NGEN, len(self._f_gen_notch)),
+            (K.M_NTWR, len(self._f_fl_notch)), (K.M_FL_SCHED, int(fl_u.size > 1)),
+        ):
+            MI[idx] = value
+        notches = [*self._f_gen_notch, *self._f_fl_notch]
+        flc = self._f_fl_lp.coefficients(n) if c.Fl_Mode > 0 else np.zeros((1, 6))
+        FC = np.zeros((K.N_FILTERS + len(notches) + flc.shape[0], 6))
+        for idx, name in ((K.F_GEN, "_f_speed"), (K.F_FL_HP, "_f_fl_hp"), (K.F_FA_HP, "_f_fa_hp"),
+                          (K.F_WE, "_f_we"), (K.F_HUB, "_f_hub"), (K.F_TQ, "_f_tq"), (K.F_PIT, "_f_pit"),
+                          (K.F_VSREF, "_f_vsref"), (K.F_PRC, "_f_prc"), (K.F_SS, "_f_ss"), (K.F_PA, "_f_pa")):
+            block = getattr(self, name, None)
+            if block is not None:  # blocks of modes that are off are never read
+                FC[idx] = block.coefficients()[0]
+        for j, f in enumerate(notches):
+            FC[K.N_FILTERS + j] = f.coefficients()[0]
+        FC[K.N_FILTERS + len(notches):] = flc
+        MI[K.M_NOTCH0], MI[K.M_FLC0], MI[K.M_FLC_ROWS] = K.N_FILTERS, K.N_FILTERS + len(notches), flc.shape[0]
+        # tables, one per row of TB
+        rows: list[np.ndarray] = []
+
+        def table(*arrays) -> tuple[int, int]:
+            rows.extend(np.ravel(np.asarray(a, dtype=float)) for a in arrays)
+            return len(rows) - len(arrays), int(np.size(arrays[0]))
+
+        sched = self._pi_pc  # pitch gain schedule: one for all members or one per member
+        kp, ki = np.atleast_2d(sched.kp), np.atleast_2d(sched.ki)
+        n_gs = max(kp.shape[0], ki.shape[0])
+        kp, ki = np.broadcast_to(kp, (n_gs, kp.shape[1])), np.broadcast_to(ki, (n_gs, ki.shape[1]))
+        MI[K.M_GS0], MI[K.M_GS_N] = table(sched.angles, kp[0], ki[0])
+        for r in range(1, n_gs):
+            table(sched.angles, kp[r], ki[r])
+        MI[K.M_GS_ROWS] = n_gs
+        fl_kp = np.asarray(c.Fl_Kp, dtype=float)
+        if fl_u.size > 1:
+            gains = fl_kp.reshape(1, -1)
+        else:  # Fl_Kp[0]: one gain, or one per member
+            first = np.atleast_1d(fl_kp[0]) if fl_kp.ndim > 1 else np.atleast_1d(fl_kp.ravel()[0])
+            gains = np.broadcast_to(first, (n if first.size > 1 else 1,))[:, None]
+        MI[K.M_FL0], MI[K.M_FL_N] = table(fl_u, *gains)
+        MI[K.M_FL_ROWS] = gains.shape[0]
+        for name_x, name_y, row, length in (("PS_WindSpeeds", "PS_BldPitchMin", K.M_PS0, K.M_PS_N),
+                                            ("PRC_WindSpeeds", "PRC_GenSpeeds", K.M_PRC0, K.M_PRC_N),
+                                            ("WE_FOPoles_v", "WE_FOPoles", K.M_FOP0, K.M_FOP_N)):
+            xy = (getattr(c, name_x), getattr(c, name_y)) if hasattr(c, name_x) else (np.zeros(1), np.zeros(1))
+            MI[row], MI[length] = table(*xy)
+        cpp, cpt, cpf, cpd = self._cp.arrays() if self._rotor is not None else (np.zeros(2), np.zeros(2),
+                                                                                 np.zeros(4), np.zeros(4))
+        MI[K.M_CPP], MI[K.M_CPP_N] = table(cpp)
+        MI[K.M_CPT], MI[K.M_CPT_N] = table(cpt)
+        MI[K.M_CPF], _ = table(cpf)
+        MI[K.M_CPD], _ = table(cpd)
+        TB = np.zeros((len(rows), max(r.size for r in rows)))
+        for r, a in enumerate(rows):
+            TB[r, :a.size] = a
+        MI[K.M_NS0] = K.N_STATE
+        MI[K.M_SIG0] = K.N_STATE + 4 * len(notches)
+        S = np.zeros((n, MI[K.M_SIG0] + K.N_SIG))
+        return _KernelData(P=P, MI=MI, FC=FC, TB=TB, S=S)
 
     # ------------------------------------------------------------------ public helpers
     def gain_schedule(self, pitch) -> tuple[np.ndarray, np.ndarray]:
@@ -785,7 +788,24 @@ class FastRosco:
         """
         c = self.params
         x = np.asarray(pitch, dtype=float)
-        return np.interp(x, c.PC_GS_angles, c.PC_GS_KP), np.interp(x, c.PC_GS_angles, c.PC_GS_KI)
+        flat = np.ascontiguousarray(x.ravel())
+        out = []
+        for table in (c.PC_GS_KP, c.PC_GS_KI):
+            y = np.empty_like(flat)
+            K.interp_array(flat, np.ascontiguousarray(np.vstack([c.PC_GS_angles, table]), dtype=float), y)
+            out.append(y.reshape(x.shape) if x.ndim else y[0])
+        return out[0], out[1]
+
+    @property
+    def _sig(self) -> dict[str, np.ndarray]:
+        """Internal signals of the last call (copies), empty before :meth:`reset`."""
+        if not self._has_sig or self._kd is None:
+            return {}
+        s0 = int(self._kd.MI[K.M_SIG0])
+        sig = self._kd.S[:, s0:s0 + K.N_SIG]
+        out = {name: sig[:, j].copy() for j, name in enumerate(K.SIGNALS)}
+        out["vs_state"] = out["vs_state"].astype(np.int64)
+        return out
 
     def internals(self) -> dict[str, np.ndarray]:
         """Copies of internal signals of the last call, each shape ``(n,)``.
@@ -800,7 +820,7 @@ class FastRosco:
         ``vs_state`` torque-controller region (ROSCO ``VS_State``, ``VS_ControlMode = 1``).
         Empty before :meth:`reset`.
         """
-        return {k: np.array(v, copy=True) for k, v in self._sig.items()}
+        return self._sig
 
     # ------------------------------------------------------------------ protocol
     def reset(self, meas: Measurements) -> Commands:
@@ -818,8 +838,10 @@ class FastRosco:
         Commands
             ``pitch`` [rad] (the measured pitch) and ``gen_torque`` [N m], shape ``(n,)``.
         """
+        vals = self._inputs(meas)
         self._build()
-        cmd = self._update(meas, True)
+        self._kd = self._pack()
+        cmd = self._update(vals, True)
         self._running = True
         return cmd
 
@@ -838,7 +860,7 @@ class FastRosco:
         """
         if not self._running:
             raise RuntimeError("FastRosco.step() needs a running controller; call reset() first")
-        return self._update(meas, False)
+        return self._update(self._inputs(meas), False)
 
     def close(self) -> None:
         """End the run (nothing to release). Idempotent; :meth:`reset` may start a new run."""
@@ -856,12 +878,12 @@ class FastRosco:
                 f"WE_Mode={c.WE_Mode}, Fl_Mode={c.Fl_Mode}, wind_estimator={self.wind_estimator!r})")
 
     # ------------------------------------------------------------------ the call
-    def _inputs(self, meas: Measurements):
+    def _inputs(self, meas: Measurements) -> np.ndarray:
+        """The measurement block ``(8, n)``, rows ``dfsm_core._kernels.MEAS_ROWS`` (a copy)."""
         if not isinstance(meas, Measurements):
             raise TypeError(f"meas must be a dfsm_core.control.Measurements; got {type(meas).__name__}")
         if meas.n != self.n:
             raise DimensionError(f"meas holds {meas.n} simulation(s); this controller has n = {self.n}")
-        # one stacked copy: the caller may update its arrays in place while filters keep references
         vals = np.empty((8, self.n))
         vals[0] = meas.time
         vals[1] = meas.gen_speed
@@ -876,311 +898,9 @@ class FastRosco:
             raise DataError("measurements are not finite")
         return vals
 
-    def _update(self, meas: Measurements, first: bool) -> Commands:  # noqa: C901 - one ROSCO call
-        c, dt, n = self.params, self.dt, self.n
-        vals = self._inputs(meas)
-        time, gen_speed, rot_speed, pitch_meas, hub_wind, gen_pwr, tt_acc, nac_racc = vals
-
-        # ---- ReadAvrSWAP: pitch feedback is the previous (actuated) command after the first call
-        bl_pitch = pitch_meas if first else self._pit_act
-
-        # ---- SetParameters (first call)
-        if first:
-            self._we_vw = hub_wind
-            self._we_vwi = hub_wind - c.WE_Gamma * rot_speed
-            self._we_op = np.ones(n, dtype=bool)
-            self._ss_dw = np.zeros(n)
-            gen_tq = np.where(gen_speed > 0.98 * c.PC_RefSpd, c.VS_RtTq,
-                              np.minimum(c.VS_RtTq, c.VS_Rgn2K * gen_speed * gen_speed))
-            self._gen_tq = gen_tq
-            self._last_tq = gen_tq
-            gen_pwr = gen_tq * gen_speed * c.VS_GenEff
-            self._pc_minpit = np.zeros(n)     # ROSCO's zero-initialised LocalVar%PC_MinPit
-            self._last_pwr = np.zeros(n)      # LocalVar%VS_LastGenPwr
-            self._gen_ar = np.zeros(n)        # LocalVar%GenArTq
-            self._gen_br = np.zeros(n)        # LocalVar%GenBrTq
-            self._vs_state = np.zeros(n, dtype=np.int64)
-            if c.WE_Mode == 2 and not self._measured_wind:
-                self._ekf_init_arrays()
-
-        # ---- PreFilterMeasuredSignals
-        gen_f, rot_f = self._f_speed.step(vals[1:3], first)
-        for f in self._f_gen_notch:
-            gen_f = f.step(gen_f, first)
-        if first:  # ROSCO forces the accelerations to 0 at its first call at t = 0
-            at0 = time == 0.0
-            nac_racc = np.where(at0, 0.0, nac_racc)
-            tt_acc = np.where(at0, 0.0, tt_acc)
-        fl_acc_f = None
-        if c.Fl_Mode > 0:
-            fl_acc_f = self._f_fl_lp.step(nac_racc if c.Fl_Mode == 2 else tt_acc, first)
-            fl_acc_f = self._f_fl_hp.step(fl_acc_f, first)
-            for f in self._f_fl_notch:
-                fl_acc_f = f.step(fl_acc_f, first)
-        if c.TD_Mode > 0:
-            fa_hpf = self._f_fa_hp.step(tt_acc, first)
-        we_vw_f = self._f_we.step(self._we_vw, first)
-        last_tq_f = self._f_tq.step(self._last_tq, first)
-        pit_f = self._f_pit.step(bl_pitch, first)
-
-        # ---- WindSpeedEstimator
-        if self._measured_wind:
-            self._we_vw = hub_wind
-        else:
-            self._wind_speed_estimator(first, rot_f, bl_pitch, last_tq_f, hub_wind)
-
-        # ---- PowerControlSetpoints / ComputeVariablesSetpoints
-        pc_ref = c.PC_RefSpd * c.PRC_R_Speed
-        if c.PRC_Mode == 1:
-            prc_wse_f = self._f_prc.step(self._we_vw, first)
-            pc_ref = np.interp(prc_wse_f, c.PRC_WindSpeeds, c.PRC_GenSpeeds)
-        ss_dw = self._ss_dw
-        pc_ref = np.where(ss_dw < 0, pc_ref - ss_dw, pc_ref)
-        pc_err = pc_ref - gen_f
-        vsm = c.VS_ControlMode
-        if vsm == 2:
-            vs_ref_tsr = (c.VS_TSRopt * self._we_vw / c.WE_BladeRadius) * c.WE_GearboxRatio
-        elif vsm == 3:
-            vs_ref_tsr = (np.maximum(gen_pwr, 0.0) / c.VS_GenEff / c.VS_Rgn2K) ** (1.0 / 3.0)
-        elif vsm == 4:
-            vs_ref_tsr = (np.maximum(self._gen_tq, 0.0) / c.VS_Rgn2K) ** 0.5
-        else:
-            vs_ref_tsr = np.full(n, c.VS_RefSpd)
-        vs_ref = self._f_vsref.step(vs_ref_tsr, first) if vsm >= 2 else vs_ref_tsr
-        vs_ref = _sat(vs_ref, c.VS_MinOMSpd, c.VS_RefSpd * c.PRC_R_Speed)
-        if c.PRC_Mode == 1:
-            vs_ref = np.interp(prc_wse_f, c.PRC_WindSpeeds, c.PRC_GenSpeeds)
-        vs_ref = np.where(ss_dw > 0, vs_ref - ss_dw, vs_ref)
-        vs_ref = np.maximum(vs_ref, c.VS_MinOMSpd)
-        vs_err = vs_ref - gen_f
-        vs_err_br = c.VS_MinOMSpd - gen_f
-        rgn3_pitch = self._pc_minpit + c.PC_Switch
-
-        # ---- StateMachine (torque regions matter for VS_ControlMode 1 only)
-        if vsm == 1:
-            r3 = 5 if c.VS_ConstPower == 1 else 4
-            if first:
-                self._vs_state = np.where(bl_pitch >= rgn3_pitch, r3, 2)
-            else:
-                self._vs_state = np.select(
-                    [bl_pitch >= rgn3_pitch, self._gen_ar >= c.VS_MaxOMTq * 1.01,
-                     (gen_f < c.VS_RefSpd) & (self._gen_br >= c.VS_MinOMTq), self._gen_br < c.VS_MinOMTq],
-                    [r3, 3, 2, 1], 0)
-
-        # ---- SetpointSmoother
-        if c.SS_Mode == 1:
-            r_total = c.PRC_R_Speed * c.PRC_R_Torque * c.PRC_R_Pitch
-            del_omega = ((bl_pitch - self._pc_minpit) / 0.524) * c.SS_VSGain \
-                - (c.VS_RtPwr * r_total - self._last_pwr) / c.VS_RtPwr * c.SS_PCGain
-            self._ss_dw = self._f_ss.step(del_omega * c.PC_RefSpd, first)
-
-        # ---- VariableSpeedControl
-        const_pwr_tq = (c.VS_RtPwr / c.VS_GenEff) / gen_f * c.PRC_R_Torque
-        if c.VS_ConstPower == 1:
-            vs_max_tq = np.minimum(const_pwr_tq, c.VS_MaxTq)
-        else:
-            vs_max_tq = c.VS_RtTq * c.PRC_R_Torque
-        if vsm >= 2:
-            gen_tq = self._pi_vs.step(vs_err, c.VS_KP, c.VS_KI, c.VS_MinTq, vs_max_tq, self._last_tq, first)
-        elif vsm == 1:
-            self._gen_ar = self._pi_vs.step(vs_err, c.VS_KP, c.VS_KI, c.VS_MaxOMTq, c.VS_ArSatTq,
-                                            c.VS_MaxOMTq, first)
-            self._gen_br = self._pi_vs_br.step(vs_err_br, c.VS_KP, c.VS_KI, c.VS_MinTq, c.VS_MinOMTq,
-                                               c.VS_MinOMTq, first)
-            s = self._vs_state
-            gen_tq = np.select([s == 1, s == 2, s == 3, s == 4, s == 5],
-                               [self._gen_br, c.VS_Rgn2K * gen_f * gen_f, self._gen_ar,
-                                np.full(n, c.VS_RtTq), const_pwr_tq], self._gen_tq)
-        else:
-            gen_tq = np.zeros(n)
-        gen_tq = _sat(gen_tq, c.VS_MinTq, np.minimum(c.VS_MaxTq, vs_max_tq))
-        gen_tq = self._rl_tq.step(gen_tq, -c.VS_MaxRat, c.VS_MaxRat, first)
-        self._gen_tq = gen_tq
-        self._last_tq = gen_tq
-        self._last_pwr = gen_pwr
-        torque_cmd = np.maximum(0.0, gen_tq)
-
-        # ---- PitchControl
-        if c.PC_ControlMode > 0:
-            kp = np.interp(pit_f, c.PC_GS_angles, c.PC_GS_KP)
-            ki = np.interp(pit_f, c.PC_GS_angles, c.PC_GS_KI)
-            pc_max = c.PC_MaxPit
-            pit_pi = self._pi_pc.step(pc_err, kp, ki, self._pc_minpit, pc_max, bl_pitch, first)
-            if c.TD_Mode > 0:
-                fa_pit = self._pi_fa.step(fa_hpf, 0.0, c.FA_KI, -c.FA_IntSat, c.FA_IntSat, 0.0, first)
-            else:
-                fa_pit = 0.0
-            if c.PS_Mode > 0:
-                ps_min = np.interp(we_vw_f, c.PS_WindSpeeds, c.PS_BldPitchMin)
-                min_pit = np.maximum(np.maximum(ps_min, c.PRC_Min_Pitch), c.PC_FinePit)
-            else:
-                min_pit = np.full(n, c.PC_FinePit)
-            self._pc_minpit = min_pit
-            pit_t = pit_pi
-            fl_pit = np.zeros(n)
-            if c.Fl_Mode > 0:
-                kp_fl = np.interp(we_vw_f, c.Fl_U, c.Fl_Kp) if c.Fl_U.size > 1 else c.Fl_Kp[0]
-                vel = self._pi_fl.step(fl_acc_f, 0.0, 1.0, -100.0, 100.0, 0.0, first)
-                fl_pit = (0.0 - vel) * kp_fl
-                pit_t = pit_t + fl_pit
-            pit_t = _sat(pit_t, min_pit, c.PC_MaxPit)
-            pit_t = self._rl_pct.step(pit_t, c.PC_MinRat, c.PC_MaxRat, first, bl_pitch)
-            pit_com = _sat(pit_t + fa_pit, min_pit, c.PC_MaxPit)
-            pit_com = self._rl_pit.step(pit_com, c.PC_MinRat, c.PC_MaxRat, first, bl_pitch)
-            pit_act = self._f_pa.step(pit_com, first) if c.PA_Mode > 0 else pit_com
-            pit_act = _sat(pit_act, c.PC_MinPit, c.PC_MaxPit)
-            pit_act = self._rl_act.step(pit_act, c.PC_MinRat, c.PC_MaxRat, first, bl_pitch)
-        else:
-            kp = ki = pit_pi = fl_pit = np.zeros(n)
-            min_pit = np.full(n, c.PC_FinePit)
-            pit_act = np.full(n, c.PC_FinePit)
-        self._pit_act = pit_act
-
-        self._sig = {
-            "gen_speed_f": gen_f, "pitch_f": pit_f, "pc_kp": kp, "pc_ki": ki, "pc_ref_speed": pc_ref,
-            "vs_ref_speed": vs_ref, "ss_del_omega": self._ss_dw, "wind_estimate": self._we_vw,
-            "wind_estimate_f": we_vw_f, "min_pitch": min_pit, "fl_pitch": fl_pit, "pitch_pi": pit_pi,
-            "gen_torque": gen_tq, "vs_state": self._vs_state,
-        }
-        return Commands(gen_torque=torque_cmd, pitch=pit_act.copy())
-
-    # ------------------------------------------------------------------ wind speed estimator
-    def _ekf_init_arrays(self) -> None:
-        n = self.n
-        z = np.zeros(n)
-        self._om_r = self._v_t = self._v_m = self._v_h = z
-        self._xh = np.zeros((3, n))
-        self._P = np.zeros((3, 3, n))
-        self._K = np.zeros((3, n))
-        self._ekf_ready = False   # every member's filter initialised at least once
-        self._ekf_seen = np.zeros(n, dtype=bool)
-
-    def _aero_torque(self, rot_speed, pitch, cp=None) -> np.ndarray:
-        """ROSCO ``AeroDynTorque`` with the previous wind estimate ``WE_Vw`` [N m]."""
-        c = self.params
-        vw = self._we_vw
-        if cp is None:
-            cp = self._cp(pitch, rot_speed * c.WE_BladeRadius / np.maximum(vw, _EPS))
-        tq = 0.5 * (c.WE_RhoAir * (_PI * c.WE_BladeRadius**2)) * (vw**3 / rot_speed) * cp
-        return np.maximum(tq, 0.0)
-
-    def _wind_speed_estimator(self, first, rot_f, bl_pitch, last_tq_f, hub_wind) -> None:
-        c, dt = self.params, self.dt
-        min_spd = 0.25 * c.VS_MinOMSpd / c.WE_GearboxRatio
-        inp_speed = np.where(rot_f < min_spd, min_spd + _EPS, rot_f)
-        inp_pitch = _sat(bl_pitch, c.PC_MinPit, self._max_op_pitch)
-        min_tq = 0.0001 * c.VS_RtTq
-        inp_torque = np.where(last_tq_f < min_tq, min_tq, last_tq_f)
-        op_last = self._we_op
-        op = ~((inp_pitch != bl_pitch) | (inp_torque != last_tq_f) | (inp_speed != rot_f))
-        self._we_op = op
-        if first:
-            restart = np.ones(self.n, dtype=bool)
-        elif c.WE_Mode > 0:
-            restart = op != op_last
-        else:
-            restart = np.zeros(self.n, dtype=bool)
-        # filtered hub wind, re-initialised at the previous estimate on (re)starts
-        if first:
-            self._f_hub.init(self._we_vw)
-        elif restart.any():
-            self._f_hub.init_where(restart, self._we_vw)
-        hub_f = self._f_hub(hub_wind)  # cos(NacVaneF) = 1
-        if c.WE_Mode == 1:
-            active = op
-            tau_r = self._aero_torque(rot_f, bl_pitch)
-            vwi_dot = c.WE_Gamma / c.WE_Jtot * (self._last_tq * c.WE_GearboxRatio - tau_r)
-            vwi = np.where(active, self._we_vwi + vwi_dot * dt, self._we_vwi)
-            self._we_vwi = vwi
-            self._we_vw = np.where(active, vwi + c.WE_Gamma * rot_f, hub_f)
-        elif c.WE_Mode == 2:
-            self._ekf(restart, op, inp_speed, inp_pitch, inp_torque, hub_f, hub_wind)
-        else:
-            self._we_vw = hub_f
-
-    def _ekf(self, restart, active, inp_speed, inp_pitch, inp_torque, hub_f, hub_wind) -> None:
-        """ROSCO's extended Kalman filter (states: rotor speed, turbulent and mean wind).
-
-        The covariance ``P`` is one ``(3, 3, n)`` array; every operation is elementwise over
-        the batch, so a member's result does not depend on ``n``.
-        """
-        c, dt, n = self.params, self.dt, self.n
-        init = active & restart
-        i_vm = np.maximum(hub_f, 3.0)
-        z = np.zeros(n)
-        if init.all():
-            om_r, v_t, v_m, v_h = inp_speed, z, i_vm, i_vm
-            xh = np.stack([inp_speed, z, i_vm])
-            P = np.zeros((3, 3, n))
-            P[0, 0] = P[1, 1] = 0.01
-            P[2, 2] = 1.0
-            K = np.zeros((3, n))
-        else:
-            upd = active & ~restart
-            R = c.WE_BladeRadius
-            L = 6.0 * R
-            r_m = 0.02
-            om0, vt0, vm0, vh0 = self._om_r, self._v_t, self._v_m, self._v_h
-            P0, K0, x0 = self._P, self._K, self._xh
-            # members never initialised hold zeros (no division guard needed otherwise)
-            guard = np.errstate(divide="ignore", invalid="ignore", over="ignore") if not self._ekf_ready \
-                else _NO_GUARD
-            with guard:
-                a_op = np.interp(vh0, c.WE_FOPoles_v, c.WE_FOPoles)
-                lam = np.empty((2, n))
-                lam[0] = np.maximum(inp_speed, _EPS) * R / vh0
-                lam[1] = inp_speed * R / np.maximum(self._we_vw, _EPS)
-                cp = self._cp(inp_pitch, lam)
-                cp_op = np.maximum(0.0, cp[0])
-                tau_r = self._aero_torque(inp_speed, inp_pitch, cp[1])
-                f12 = 1.0 / (2.0 * c.WE_Jtot) * c.WE_RhoAir * _PI * R**2 * (1.0 / om0) * 3.0 * cp_op * vh0**2
-                f22 = -_PI * vm0 / (2.0 * L)
-                f23 = -_PI * vt0 / (2.0 * L)
-                # F P; F = [[a_op, f12, f12], [0, f22, f23], [0, 0, 0]]
-                fp = np.empty((3, 3, n))
-                fp[0] = a_op * P0[0] + f12 * P0[1] + f12 * P0[2]
-                fp[1] = f22 * P0[1] + f23 * P0[2]
-                fp[2] = 0.0
-                m = fp + fp.transpose(1, 0, 2)
-                m[0, 0] += 0.00001
-                m[1, 1] += (_PI * vm0**3 * 0.18**2) / L
-                m[2, 2] += 2.0**2 / 600.0
-                P = P0 + dt * (m - (K0 * r_m)[:, None] * K0[None, :])
-                # prediction of the state
-                xh = np.empty((3, n))
-                xh[0] = x0[0] + dt * (1.0 / c.WE_Jtot * (tau_r - c.WE_GearboxRatio * inp_torque))
-                xh[1] = x0[1] + dt * (-(_PI * vm0 / (2.0 * L)) * vt0)
-                xh[2] = x0[2]
-                # measurement update (H = [1, 0, 0])
-                K = P[:, 0] / (P[0, 0] + r_m)
-                xh = xh + K * (inp_speed - om0)
-                P = P - K[:, None] * P[0][None, :]
-                om_r = np.maximum(xh[0], _EPS)
-                v_t = xh[1]
-                v_m = xh[2]
-                v_h = v_t + v_m
-            nan = np.isnan(v_h)
-            if nan.any():
-                om_r = np.where(nan, inp_speed, om_r)
-                v_t = np.where(nan, 0.0, v_t)
-                v_m = np.where(nan, hub_wind, v_m)
-                v_h = np.where(nan, hub_wind, v_h)
-            if not upd.all():  # members re-initialised or with the estimator inactive
-                def pick(new_init, new_upd, old):
-                    return np.where(init, new_init, np.where(upd, new_upd, old))
-                om_r = pick(inp_speed, om_r, om0)
-                v_t = pick(z, v_t, vt0)
-                v_m = pick(i_vm, v_m, vm0)
-                v_h = pick(i_vm, v_h, vh0)
-                xh = pick(np.stack([inp_speed, z, i_vm]), xh, x0)
-                p_init = np.zeros((3, 3, 1))
-                p_init[0, 0] = p_init[1, 1] = 0.01
-                p_init[2, 2] = 1.0
-                P = pick(p_init, P, P0)
-                K = pick(0.0, K, K0)
-        if not self._ekf_ready:
-            self._ekf_seen = self._ekf_seen | init
-            self._ekf_ready = bool(self._ekf_seen.all())
-        self._om_r, self._v_t, self._v_m, self._v_h = om_r, v_t, v_m, v_h
-        self._xh, self._P, self._K = xh, P, K
-        self._we_vw = np.where(active, v_m + v_t, hub_f)
+    def _update(self, vals: np.ndarray, first: bool) -> Commands:
+        kd = self._kd
+        out = np.empty((2, self.n))
+        K.rosco_step(first, vals, *kd, out)
+        self._has_sig = True
+        return Commands(gen_torque=out[0], pitch=out[1])

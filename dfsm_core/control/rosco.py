@@ -564,16 +564,39 @@ class RoscoController:
         if not fail.any():
             return
         if status != -1 and fail.min() < 0:
-            i = int(np.flatnonzero(self._fail < 0)[0])
-            self._state = "failed"
-            raise RoscoError(
-                f"ROSCO failed (aviFAIL {int(self._fail[i])}) for simulation {i} of {self.n} at "
-                f"t = {float(self._swap[i, _I_TIME]):.6g} s, status {status}: {self._message(i)} "
-                f"[parameter file {self.discon_path}]"
-            )
+            self._raise_failure(int(np.flatnonzero(self._fail < 0)[0]), status)
         if fail.max() > 0:
             for i in np.flatnonzero(fail > 0):
                 log.debug("ROSCO warning for simulation %d: %s", i, self._message(int(i)))
+
+    def _raise_failure(self, i: int, status: int) -> None:
+        """Mark the controller failed and raise ROSCO's error of member ``i``."""
+        self._state = "failed"
+        raise RoscoError(
+            f"ROSCO failed (aviFAIL {int(self._fail[i])}) for simulation {i} of {self.n} at "
+            f"t = {float(self._swap[i, _I_TIME]):.6g} s, status {status}: {self._message(i)} "
+            f"[parameter file {self.discon_path}]"
+        )
+
+    # ------------------------------------------------------------------ compiled loops
+
+    def _entry_points(self) -> list[tuple[int, np.ndarray]]:
+        """Per member: the address of its ``DISCON`` and its five arguments (``uint64``).
+
+        For :func:`dfsm_core.simulate.simulate`, which calls the library from compiled code
+        on the swap row and buffers of this controller (status 1 calls only; the first and
+        the final call stay here). The controller must be running.
+        """
+        if self._state != "running":
+            raise RuntimeError(f"RoscoController is not running (state {self._state!r}); call reset() first")
+        return [(int(ctypes.cast(fn, ctypes.c_void_p).value), np.array([a, b, c, d, e], dtype=np.uint64))
+                for fn, a, b, c, d, e in self._args]
+
+    def _log_warnings(self, counts) -> None:
+        """Log (debug) the warnings members reported in a compiled loop (``counts`` per member)."""
+        for i in np.flatnonzero(np.asarray(counts) > 0):
+            log.debug("ROSCO warnings for simulation %d in %d call(s), the last: %s", i, int(counts[i]),
+                      self._message(int(i)))
 
     def _message(self, i: int) -> str:
         raw = self._msg.raw[i * _MSG_SIZE:(i + 1) * _MSG_SIZE]
