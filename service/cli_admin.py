@@ -200,6 +200,9 @@ def serve(
     host: str = typer.Option("127.0.0.1", help="Interface to listen on."),
     port: int = typer.Option(8000, help="TCP port."),
     log_level: str = typer.Option("info", help="uvicorn log level."),
+    workers: int = typer.Option(1, min=1, help="API processes. More than 1 needs DFSM_REDIS_URL: the studies then "
+                                               "run on Celery workers, not in the API (the in-process executor "
+                                               "runs in one process)."),
 ) -> None:
     """Run the API with uvicorn (docs at /docs). Refuses a database whose schema is not at head."""
     from sqlalchemy.exc import OperationalError
@@ -219,7 +222,14 @@ def serve(
 
     err.print(f"serving on http://{host}:{port} (docs: http://{host}:{port}/docs), database "
               f"{redact_url(settings.database_url)}", highlight=False)
-    uvicorn.run(app, host=host, port=port, log_level=log_level)
+    if workers == 1:
+        uvicorn.run(app, host=host, port=port, log_level=log_level)
+        return
+    if not settings.redis_url:
+        _fail("--workers > 1 needs DFSM_REDIS_URL (Celery runs the studies); without it the in-process "
+              "executor runs studies in the API process, so serve with one worker")
+    app.state.db.engine.dispose()  # each worker process builds its own app from the same environment
+    uvicorn.run("service.app:create_app", factory=True, host=host, port=port, log_level=log_level, workers=workers)
 
 
 def worker(

@@ -127,6 +127,10 @@ def test_cli_db_upgrade_team_create_and_serve(cli, fresh_db_url, monkeypatch, tm
     assert r.exit_code == 0, r.output
     assert "is at revision 0002" in r.output
     assert cli("db", "current").exit_code == 0
+    monkeypatch.delenv("DFSM_REDIS_URL", raising=False)
+    monkeypatch.delenv("REDIS_URL", raising=False)
+    r = cli("serve", "--port", "0", "--workers", "2")  # studies would run in every API process
+    assert r.exit_code == 2 and "--workers > 1 needs DFSM_REDIS_URL" in r.output, r.output
 
     r = cli("team", "create", "acme")
     assert r.exit_code == 0, r.output
