@@ -80,13 +80,16 @@ class FitSpec:
     smooth_hz : float or None
         Cut-off of a zero-phase low-pass applied to the states before differentiating [Hz].
     smooth_inputs : bool
-        Apply the same low-pass to the inputs of the derivative regression (default). A
-        linear filter applied to both sides of ``xi' = A xi + B u`` leaves the relation
-        exact; filtering only the states does not, and the step-to-step changes of the
-        controller's commands then bias the fit (measured: reference plant driven by white
-        pitch steps, tower mode 0.463 Hz at 0.1 % damping unfiltered, 0.469 Hz at 2.2 %
-        filtered, plant 0.478 Hz; on the real OpenFAST runs closed-loop pitch RMS 0.46 ->
-        0.42 deg). The outputs are not filtered (filtering them worsened the closed loop).
+        Apply the same low-pass to the inputs of the derivative regression. A linear filter
+        applied to both sides of ``xi' = A xi + B u`` leaves the relation exact; filtering
+        only the states (the default) does not, and step-to-step changes of the commands
+        then bias the fit (measured: reference plant driven open loop by white pitch steps,
+        tower mode 0.463 Hz at 0.1 % damping unfiltered, 0.469 Hz at 2.2 % filtered, plant
+        0.478 Hz; on the real OpenFAST runs closed-loop pitch RMS 0.46 -> 0.42 deg). Off by
+        default all the same: on the closed-loop reference-plant runs of
+        ``benchmarks.multifidelity`` (5 winds, 0.05 s) the model fitted with it, stable on
+        its own, went unstable in closed loop with the controller at 18 m/s. The outputs are
+        never filtered (filtering them worsened the closed loop).
     emphasis : (float, float) or None
         ``(f_hz, gain)``: weigh the derivative regression towards content above ``f_hz``
         (regressors and targets ``v + gain * highpass(v)``, 2nd-order zero-phase
@@ -141,7 +144,7 @@ class FitSpec:
     transient: float = 100.0
     dt: float | None = 0.05
     smooth_hz: float | None = 1.0
-    smooth_inputs: bool = True
+    smooth_inputs: bool = False
     emphasis: Sequence[float] | None = None
     margin: float = 1e-3
     bin_width: float = 1.0

@@ -312,3 +312,19 @@ def test_emphasis_keeps_an_exact_relation_exact(known):
         got = _theta(model.A[i], model.B[i], model.c[i], rows)
         rel = np.abs(got - true) / np.abs(true).max(axis=1, keepdims=True)
         assert rel.max() < 5e-3, f"bin {w}: max row-relative error of [A|B|c] {rel.max():.2e}"
+
+
+def test_smoothing_the_inputs_with_the_states_keeps_the_relation(known):
+    """With a low-pass on the states, filtering the inputs too (the same filter on both sides
+    of xi' = A xi + B u) recovers the known matrices far better (measured 0.09 vs 0.26
+    max row-relative error at 0.5 Hz)."""
+    sysm, runs = known
+    rows = None
+    err = {}
+    for si in (False, True):
+        model = fit_dfsm(runs, exact_spec(smooth_hz=0.5, smooth_inputs=si, dt=None))
+        rows = model.structure.unknown_rows
+        err[si] = max(
+            np.abs(np.hstack([model.A[i][rows], model.B[i][rows]]) - np.hstack([sysm.A[i][rows], sysm.B[i][rows]])).max()
+            / np.abs(np.hstack([sysm.A[i][rows], sysm.B[i][rows]])).max() for i in range(len(WINDS)))
+    assert err[True] < 0.5 * err[False], err
