@@ -1,7 +1,7 @@
 # The paper's multi-fidelity controller study (Prob. "multifid-formulation") on the built-in
 # reference plant: minimize the Weibull-weighted tower-base DEL_t over the pitch-controller
 # and floating-feedback gains, subject to max(omega_g) <= 1.25 omega_g,rated.
-# Small enough for a few minutes on two cores:  dfsm run examples/controller_mf.yaml
+# Small enough for about a minute on two cores:  dfsm run examples/controller_mf.yaml
 name: controller_mf
 kind: controller
 fidelity: multi
