@@ -4,7 +4,8 @@
   :class:`Measurements` / :class:`Commands`.
 - :mod:`.rosco`: :class:`RoscoController`, the real compiled ROSCO library driven through
   its DISCON interface.
-- :mod:`.fast`: :class:`FastRosco`, a vectorized ROSCO-compatible controller in NumPy.
+- :mod:`.fast`: :class:`FastRosco`, a ROSCO-compatible controller for many simulations at once
+  (its control law compiled with numba, :mod:`dfsm_core._kernels`).
 - :mod:`.discon`, :mod:`.tuning`: ROSCO parameter files and the tuning x_c -> parameters.
 - :mod:`.replay`: :class:`ReplayController`, recorded commands (open loop).
 """

@@ -82,8 +82,8 @@ Batching
 Points are grouped by plant definition; each group is one simulation of ``n_points *
 n_cases`` members. At low fidelity the controller parameters that ``x_c`` sets
 (``PC_GS_KP``, ``PC_GS_KI``, ``Fl_Kp``, ``F_FlCornerFreq``) become per-member arrays of one
-:class:`~dfsm_core.control.fast.FastRosco` (about 0.4 ms per step for the whole batch
-instead of 0.35 ms per point). This relies on FastRosco internals, so it is checked once per
+:class:`~dfsm_core.control.fast.FastRosco` (one compiled kernel call per step for the whole
+batch instead of one per point). This relies on FastRosco internals, so it is checked once per
 evaluator against separate controllers on a short synthetic run and replaced by a stack of
 separate controllers (correct, slower) if they disagree.
 

@@ -1,4 +1,5 @@
-"""The vectorized NumPy ROSCO, :class:`dfsm_core.control.fast.FastRosco`, against the real one.
+"""The batched ROSCO-compatible controller, :class:`dfsm_core.control.fast.FastRosco` (numba-compiled
+law), against the real one.
 
 Closed loop: a rigid rotor ``J dw/dt = Q_aero(w, beta, U_rel) - tau_g`` (direct drive, Cp
 table of the IEA-15 deck) on a 1-DOF platform pitch ``I th'' + c th' + k th = H T(w, beta,
