@@ -34,6 +34,23 @@ def quiet_fortran():
         os.close(devnull)
 
 
+def add_fit_options(ap) -> None:
+    """The ``FitSpec`` options a benchmark can switch (default: the default FitSpec)."""
+    ap.add_argument("--emphasis", type=float, nargs=2, metavar=("F_HZ", "GAIN"), default=None,
+                    help="FitSpec.emphasis (default off)")
+    ap.add_argument("--smooth-inputs", action="store_true", help="FitSpec.smooth_inputs (default off)")
+
+
+def fit_options(args) -> dict:
+    """FitSpec fields of :func:`add_fit_options`' arguments (only those switched on)."""
+    fit = {}
+    if args.emphasis is not None:
+        fit["emphasis"] = list(args.emphasis)
+    if args.smooth_inputs:
+        fit["smooth_inputs"] = True
+    return fit
+
+
 def fit_and_validate(train, valid, discon, t_start: float = 100.0, fit: dict | None = None):
     """Fit a DFSM (default FitSpec, or these fields) and replay ``valid`` in closed loop with
     the real ROSCO.

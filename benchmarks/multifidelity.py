@@ -29,6 +29,7 @@ import warnings
 
 import numpy as np
 
+from benchmarks._common import add_fit_options, fit_options
 from dfsm_core.loadcases import dlc16_set
 from dfsm_core.optimize import InMemoryCache, SingleFidelityOptions, TrustRegionOptions, controller_problem
 from dfsm_core.optimize.drivers import run_high, run_low
@@ -62,8 +63,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--max-evals", type=int, default=80, help="budget of the single-fidelity runs")
     ap.add_argument("--mf-max-hf", type=int, default=MF_MAX_HF)
     ap.add_argument("--no-dt-check", action="store_true")
-    ap.add_argument("--emphasis", type=float, nargs=2, metavar=("F_HZ", "GAIN"), default=None,
-                    help="FitSpec.emphasis of the DFSM (default off)")
+    add_fit_options(ap)
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", OptimizeWarning)
     t_start = time.perf_counter()
@@ -76,7 +76,7 @@ def main(argv=None) -> dict:
     # --- DFSM from the HF runs at x_init (the MF evaluator keeps them as its x_init evaluation)
     mf_ev = ControllerEvaluator(cases, cache=InMemoryCache())
     t0 = time.perf_counter()
-    fit = {"margin": 0.01} if args.emphasis is None else {"margin": 0.01, "emphasis": list(args.emphasis)}
+    fit = {"margin": 0.01, **fit_options(args)}
     model, info = fit_dfsm_at(mf_ev, X_INIT, fit=fit)
     build_s = time.perf_counter() - t0
     mf_ev = mf_ev.replace(model=model, keep_counts=True)
@@ -181,6 +181,7 @@ def main(argv=None) -> dict:
         "t_lf_eval_batched_s": round(st_mf["low"]["per_point_s"], 3),
         "lf_s": round(lf_s, 1), "hf_s": round(hf_s, 1), "mf_s": round(mf_s, 1),
         "dt_check": dt_check,
+        "fit": fit,
         "cases": len(cases), "winds": winds, "seeds": args.seeds, "duration": args.duration,
         "transient": args.transient, "dt": args.dt,
         "runtime_s": round(time.perf_counter() - t_start, 1),

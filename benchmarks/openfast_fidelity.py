@@ -11,11 +11,12 @@ can say how close it is. Last line: one JSON object.
 """
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
 
-from benchmarks._common import fit_and_validate, quiet_fortran, shared_data
+from benchmarks._common import add_fit_options, fit_and_validate, fit_options, quiet_fortran, shared_data
 from dfsm_core.control.rosco import RoscoController
 from dfsm_core.io import read_run
 from dfsm_core.plants.reference import ReferencePlant
@@ -27,12 +28,16 @@ TRAIN = ("U12_S12001.outb", "U14_S14001.outb", "U16_S16001.outb")
 VALID = ("U12_S12003.outb", "U14_S14003.outb", "U16_S16003.outb")
 
 
-def main() -> dict:
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_fit_options(ap)
+    args = ap.parse_args(argv)
+    fit = fit_options(args)
     d = shared_data() / "openfast"
     discon = d / "DISCON.IN"
     train = [read_run(d / f) for f in TRAIN]
     valid = [read_run(d / f) for f in VALID]
-    model, rep, fit_s = fit_and_validate(train, valid, discon)
+    model, rep, fit_s = fit_and_validate(train, valid, discon, fit=fit)
     print(f"\n{'run':<18}{'pitch rms':>10}{'gs rms':>8}{'pitch std':>10}{'power std':>10}{'ptfm std':>9}{'DEL err':>9}")
     for r in rep.runs:
         if r["failed"]:
@@ -71,6 +76,7 @@ def main() -> dict:
         if name != "del":
             ref[f"reference_{name}_std_ratio"] = float(np.mean([s for _, s in vals]))
     result = {
+        "fit": fit,
         "pitch_rms_deg": summ.get("pitch_rms"),
         "genspeed_rms_rpm": summ.get("gen_speed_rms"),
         "pitch_std_ratio": summ.get("pitch_std_ratio"),

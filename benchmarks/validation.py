@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from benchmarks._common import fit_and_validate, quiet_fortran, shared_data
+from benchmarks._common import add_fit_options, fit_and_validate, fit_options, quiet_fortran, shared_data
 from dfsm_core.control.rosco import RoscoController
 from dfsm_core.loadcases import LoadCase
 from dfsm_core.plants.reference import ReferencePlant
@@ -50,8 +50,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--test-seeds", type=int, default=2)
     ap.add_argument("--duration", type=float, default=400.0)
     ap.add_argument("--dt", type=float, default=0.025)
-    ap.add_argument("--emphasis", type=float, nargs=2, metavar=("F_HZ", "GAIN"), default=None,
-                    help="FitSpec.emphasis (default: off, the default FitSpec)")
+    add_fit_options(ap)
     args = ap.parse_args(argv)
     discon = shared_data() / "openfast" / "DISCON.IN"
     train_cases = [LoadCase(w, seed=100 * int(w) + s, duration=args.duration, dt=args.dt)
@@ -64,7 +63,7 @@ def main(argv=None) -> dict:
     hf_s = time.perf_counter() - t0
     print(f"high fidelity (reference plant + ROSCO): {len(train)} training and {len(test)} test runs "
           f"of {args.duration:g} s in {hf_s:.1f} s")
-    fit = {} if args.emphasis is None else {"emphasis": list(args.emphasis)}
+    fit = fit_options(args)
     model, rep, fit_s = fit_and_validate(train, test, discon, fit=fit)
     print(f"\n{'run':<26}{'pitch MSE':>10}{'power mean':>11}{'power range':>12}{'DEL err':>9}")
     for r in rep.runs:
@@ -87,7 +86,7 @@ def main(argv=None) -> dict:
         "runs_test": len(test),
         "fit_s": round(fit_s, 3),
         "hf_s": round(hf_s, 1),
-        "emphasis": args.emphasis,
+        "fit": fit,
     }
     print(json.dumps(result))
     return result

@@ -25,6 +25,7 @@ known and not fitted. The procedure per bin:
 """
 from __future__ import annotations
 
+import functools
 import time as _time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable, Sequence
@@ -85,10 +86,10 @@ class FitSpec:
         only the states (the default) does not, and step-to-step changes of the commands
         then bias the fit (measured: reference plant driven open loop by white pitch steps,
         tower mode 0.463 Hz at 0.1 % damping unfiltered, 0.469 Hz at 2.2 % filtered, plant
-        0.478 Hz; on the real OpenFAST runs closed-loop pitch RMS 0.46 -> 0.42 deg). Off by
-        default all the same: on the closed-loop reference-plant runs of
-        ``benchmarks.multifidelity`` (5 winds, 0.05 s) the model fitted with it, stable on
-        its own, went unstable in closed loop with the controller at 18 m/s. The outputs are
+        0.478 Hz; ``benchmarks.openfast_fidelity --smooth-inputs``: closed-loop pitch RMS
+        0.46 -> 0.42 deg). Off by default all the same: in ``benchmarks.multifidelity
+        --smooth-inputs`` (reference-plant runs, 5 winds, 0.05 s) the model fitted with it,
+        stable on its own, goes unstable in closed loop with the controller at 18 m/s. The outputs are
         never filtered (filtering them worsened the closed loop).
     emphasis : (float, float) or None
         ``(f_hz, gain)``: weigh the derivative regression towards content above ``f_hz``
@@ -98,7 +99,8 @@ class FitSpec:
         at 10-18 m/s: plain fit 0.34-0.45 Hz with zero damping (the plant: 0.478 Hz),
         ``(0.3, 3)`` 0.46-0.48 Hz at 1.4-2.1 % with no repair needed, and in closed loop
         (``benchmarks.validation``) tower-base DEL error 19 % -> 7 %. But on the real
-        OpenFAST runs it made 2 of 3 validation runs fail, and in
+        OpenFAST runs it made all 3 validation runs fail (``benchmarks.openfast_fidelity
+        --emphasis 0.3 3``), and in
         ``benchmarks.multifidelity`` (shorter runs at 0.05 s) the DFSM's DEL_t at the initial
         point was 23 % high and the multi-fidelity optimum 15 % worse than without it, so it
         is off by default: an option to try and validate, not a setting to trust.
@@ -421,12 +423,12 @@ def _max_real(bp, Theta, pts) -> float:
     return max(float(np.max(np.linalg.eigvals(w * A + F).real)) for w, F in pts)
 
 
-def _project_stable(bp: _BinProblem, Theta_ref: np.ndarray, margin: float, pts, safe: np.ndarray,
-                    maxiter: int = 200):
+def _project_stable(bp: _BinProblem, Theta_ref: np.ndarray, margin: float, pts,
+                    safe: Callable[[], np.ndarray], maxiter: int = 200):
     """Closest parameters to ``Theta_ref`` (metric: scaled Gram matrix) meeting the margin.
 
     SLSQP on the eigenvalue constraints first; where it stalls (the spectral abscissa is not
-    smooth), :func:`_homotopy_repair` moves the result towards ``safe``, which meets the
+    smooth), :func:`_homotopy_repair` moves the result towards ``safe()``, which meets the
     margin by construction, so the repair cannot fail.
     """
     n_unk, n_reg = Theta_ref.shape
@@ -467,7 +469,8 @@ def _project_stable(bp: _BinProblem, Theta_ref: np.ndarray, margin: float, pts, 
     Theta = bp.from_scaled(bp.unpack(res.x))
     if not np.all(np.isfinite(Theta)) or _max_real(bp, Theta, pts) > -margin:
         # from the stalled SLSQP point and from the unconstrained fit; keep the closer one
-        cands = [_homotopy_repair(bp, T0, safe, margin, pts)
+        target = safe()
+        cands = [_homotopy_repair(bp, T0, target, margin, pts)
                  for T0 in (Theta, Theta_ref) if np.all(np.isfinite(T0))]
         Theta = min(cands, key=lambda T: obj(bp.pack(bp.to_scaled(T)))[0])
     return Theta, int(res.nit)
@@ -694,7 +697,9 @@ def _fit_bin(bp: _BinProblem, spec: FitSpec, neighbour: dict | None, s_points: S
     ls_max_real = float(np.max(np.linalg.eigvals(A_ls).real))
     # meets every constraint by construction: the neighbour itself (A(s) is then the
     # neighbour's A all along the interval), or decoupled damped modes for the first bin
-    safe = neighbour["Theta"] if neighbour is not None else _safe_theta(bp, Theta_ls, spec.margin)
+    # (made only when a repair needs it: the first bin's may be impossible for its structure)
+    safe = functools.cache(lambda: neighbour["Theta"] if neighbour is not None
+                           else _safe_theta(bp, Theta_ls, spec.margin))
     proj_iters = 0
     if _max_real(bp, Theta_ls, pts) > -spec.margin:
         Theta_stable, proj_iters = _project_stable(bp, Theta_ls, spec.margin, pts, safe)
@@ -726,8 +731,8 @@ def _fit_bin(bp: _BinProblem, spec: FitSpec, neighbour: dict | None, s_points: S
     if guarantee and nb_A is not None:
         dense = _constraint_points(bp, nb_A, np.linspace(0.0, 1.0, 101)[1:-1])
         if _max_real(bp, Theta, dense) > -spec.margin:
-            fixed = _homotopy_repair(bp, Theta, safe, spec.margin, dense)
-            d = safe - Theta
+            fixed = _homotopy_repair(bp, Theta, safe(), spec.margin, dense)
+            d = safe() - Theta
             homotopy = float(np.sum((fixed - Theta) * d) / max(np.sum(d * d), 1e-300))
             Theta, repaired = fixed, True
     A, B, c = bp.assemble(Theta)

@@ -25,6 +25,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import Request
 
 __all__ = [
+    "multipart_files_body",
     "MAX_FIELD_BYTES",
     "MAX_FILES",
     "MAX_FIELDS",
@@ -273,3 +274,11 @@ async def parse_upload(request: Request, folder: Path, limit: int) -> ParsedUplo
     finally:
         collector.close()
     return collector.result
+
+
+def multipart_files_body(field: str, description: str, **properties: dict) -> dict:
+    """OpenAPI ``openapi_extra`` of a route that reads a streamed multipart upload itself:
+    a required array of files ``field`` and the optional text ``properties``."""
+    files = {"type": "array", "items": {"type": "string", "format": "binary"}, "description": description}
+    schema = {"type": "object", "required": [field], "properties": {field: files, **properties}}
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": schema}}}}

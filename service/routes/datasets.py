@@ -31,7 +31,7 @@ from ..db.models import DatasetKind
 from ..deps import ArtifactsDep, CurrentTeam, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..schemas.datasets import DatasetPublic, DatasetsPublic
-from ..uploads import ParsedUpload, StagedFile, UploadError, parse_upload
+from ..uploads import ParsedUpload, StagedFile, UploadError, multipart_files_body, parse_upload
 
 logger = logging.getLogger(__name__)
 
@@ -42,26 +42,10 @@ TEXT_FIELDS = ("name", "signals")
 _KIND_OF_EXT = {".outb": DatasetKind.OPENFAST, ".out": DatasetKind.OPENFAST,
                 ".csv": DatasetKind.CSV, ".parquet": DatasetKind.CSV}
 
-_UPLOAD_BODY = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": [FILE_FIELD],
-                    "properties": {
-                        FILE_FIELD: {"type": "array", "items": {"type": "string", "format": "binary"},
-                                     "description": "OpenFAST .outb/.out files, or CSV/Parquet tables."},
-                        "name": {"type": "string", "maxLength": 200, "description": "Dataset name."},
-                        "signals": {"type": "array", "items": {"type": "string"},
-                                    "description": "Canonical signals every file must hold."},
-                    },
-                }
-            }
-        },
-    }
-}
+_UPLOAD_BODY = multipart_files_body(
+    FILE_FIELD, "OpenFAST .outb/.out files, or CSV/Parquet tables.",
+    name={"type": "string", "maxLength": 200, "description": "Dataset name."},
+    signals={"type": "array", "items": {"type": "string"}, "description": "Canonical signals every file must hold."})
 
 
 def _fail(detail: str, code: int = status.HTTP_422_UNPROCESSABLE_CONTENT) -> HTTPException:

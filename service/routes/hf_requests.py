@@ -34,6 +34,7 @@ from ..artifacts import ArtifactStore
 from ..db import repository as repo
 from ..deps import ArtifactsDep, CurrentTeam, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
+from ..uploads import multipart_files_body
 from ..schemas.hf_requests import HFRequestPublic, HFRequestsPublic
 from ..uploads import ParsedUpload, UploadError, parse_upload
 from .studies import get_dispatcher
@@ -46,24 +47,8 @@ DispatcherDep = Annotated[Any, Depends(get_dispatcher)]
 _NOT_FOUND = {404: {"model": ErrorPublic, "description": "Missing, or another team's: `HF request not found`."}}
 StatusQuery = Annotated[Optional[str], Query(alias="status", description="Only this status: pending, uploaded, done.")]
 
-_UPLOAD_BODY = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": [svc.FILE_FIELD],
-                    "properties": {
-                        svc.FILE_FIELD: {"type": "array", "items": {"type": "string", "format": "binary"},
-                                         "description": "One OpenFAST output per case of the request, named "
-                                                        "<case_id>.outb or <case_id>.out."},
-                    },
-                }
-            }
-        },
-    }
-}
+_UPLOAD_BODY = multipart_files_body(
+    svc.FILE_FIELD, "One OpenFAST output per case of the request, named <case_id>.outb or <case_id>.out.")
 
 
 def _page(session: Session, store: ArtifactStore, rows: list, count: int) -> HFRequestsPublic:
