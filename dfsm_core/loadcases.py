@@ -59,6 +59,11 @@ _WAVE_STREAM = 0x57415645  # "WAVE": tag of the wave random stream
 _WAVE_SEED_OFFSET = 500_000  # derived wave seed = seed + offset (the reference runs' rule)
 
 
+#: Kinds of wind a load case can have (:attr:`LoadCase.wind_field`).
+WIND_FIELDS = ("uniform", "turbsim")
+_TURBSIM_FIELDS = ("wind_field", "turbulence_model", "shear_exponent", "grid_points")
+
+
 # ----------------------------------------------------------------------- validation
 def _seed(value, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < 0:
@@ -356,6 +361,22 @@ class LoadCase:
         reference runs, e.g. 12001 -> 512001). Stored resolved.
     hub_height : float
         Hub height [m] (IEA-15-240-RWT: 150 m).
+    wind_field : {"uniform", "turbsim"}
+        ``"uniform"`` (default): one hub-height Kaimal series (:func:`kaimal_wind`), given
+        to OpenFAST as uniform wind over the rotor. ``"turbsim"``: a TurbSim full field
+        (:mod:`dfsm_core.turbsim`; OpenFAST InflowWind ``WindType 3``), made once per load
+        case and TurbSim version; :meth:`generate` then returns the field's hub-height
+        series and :meth:`rotor_wind` its rotor-disk average (what the DFSM is driven by).
+    turbulence_model : str
+        TurbSim ``IEC_WindType`` (``"NTM"``, ``"1ETM"``...); ``turbsim`` only.
+    shear_exponent : float
+        Power-law shear exponent of the field's mean profile [-]; ``turbsim`` only
+        (reference runs: 0.14).
+    grid_points : int
+        TurbSim grid points per side (odd, >= 3; reference runs: 21); ``turbsim`` only.
+
+    The last four enter :meth:`to_dict` (and the key) only for ``wind_field="turbsim"``,
+    so the keys of uniform-wind cases are those of earlier versions.
     """
 
     mean_wind: float
@@ -369,6 +390,10 @@ class LoadCase:
     gamma: float = 3.3
     wave_seed: int | None = None
     hub_height: float = 150.0
+    wind_field: str = "uniform"
+    turbulence_model: str = "NTM"
+    shear_exponent: float = 0.14
+    grid_points: int = 21
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -391,6 +416,22 @@ class LoadCase:
         ws = self.seed + _WAVE_SEED_OFFSET if self.wave_seed is None else _seed(self.wave_seed, "wave_seed")
         set_(self, "wave_seed", ws)
         set_(self, "hub_height", _positive_scalar(self.hub_height, "hub_height"))
+        if self.wind_field not in WIND_FIELDS:
+            raise DFSMError(f"wind_field must be one of {', '.join(map(repr, WIND_FIELDS))}; got {self.wind_field!r}")
+        tm = self.turbulence_model.strip().upper() if isinstance(self.turbulence_model, str) else self.turbulence_model
+        if tm not in ("NTM", "1ETM", "2ETM", "3ETM"):
+            raise DFSMError(f"turbulence_model must be 'NTM' or 'xETM' (x = turbine class 1, 2, 3); got "
+                            f"{self.turbulence_model!r}")
+        set_(self, "turbulence_model", tm)
+        sh = self.shear_exponent
+        if isinstance(sh, bool) or not isinstance(sh, (int, float, np.integer, np.floating)) or not \
+                (math.isfinite(float(sh)) and -1.0 < float(sh) < 1.0):
+            raise DFSMError(f"shear_exponent must be a number in (-1, 1); got {sh!r}")
+        set_(self, "shear_exponent", float(sh))
+        g = self.grid_points
+        if isinstance(g, bool) or not isinstance(g, (int, np.integer)) or not 3 <= int(g) <= 101 or int(g) % 2 == 0:
+            raise DFSMError(f"grid_points must be an odd integer in [3, 101] (a grid point at the hub); got {g!r}")
+        set_(self, "grid_points", int(g))
 
     # ------------------------------------------------------------------ series
     def generate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -405,10 +446,25 @@ class LoadCase:
         wave : ndarray, shape (n_t,)
             Wave elevation [m] (:func:`jonswap_waves`).
         """
-        t, w = kaimal_wind(self.mean_wind, self.duration, self.dt, self.seed,
-                           self.turbulence_class, self.hub_height)
+        if self.wind_field == "turbsim":
+            from .turbsim import field_inputs
+
+            t, w, _ = field_inputs(self)
+        else:
+            t, w = kaimal_wind(self.mean_wind, self.duration, self.dt, self.seed,
+                               self.turbulence_class, self.hub_height)
         _, eta = jonswap_waves(self.hs, self.tp, self.gamma, self.duration, self.dt, self.wave_seed)
         return t, w, eta
+
+    def rotor_wind(self) -> np.ndarray | None:
+        """Free rotor-averaged wind of a ``turbsim`` case (mean of the field over the rotor
+        disk, on :meth:`generate`'s time grid) [m/s]; None for uniform wind (the DFSM side
+        then filters the hub series, :func:`rotor_averaged_wind`)."""
+        if self.wind_field != "turbsim":
+            return None
+        from .turbsim import field_inputs
+
+        return field_inputs(self)[2]
 
     @property
     def analysis_duration(self) -> float:
@@ -420,6 +476,8 @@ class LoadCase:
         """JSON-safe description: ``generator`` first, then the fields in declaration order."""
         d: dict = {"generator": GENERATOR}
         for fld in fields(self):
+            if fld.name in _TURBSIM_FIELDS and self.wind_field != "turbsim":
+                continue
             v = getattr(self, fld.name)
             d[fld.name] = v if isinstance(v, (int, str)) else float(v)
         return d
@@ -563,6 +621,7 @@ def dlc16_set(
     tp: float = 9.0,
     gamma: float = 3.3,
     hub_height: float = 150.0,
+    **wind: object,
 ) -> LoadCaseSet:
     """Power-production set (mean winds x seeds, NTM wind, one sea state) with Weibull weights.
 
@@ -591,12 +650,18 @@ def dlc16_set(
         :func:`dfsm_core.metrics.weibull_weights`).
     transient, turbulence_class, hs, tp, gamma, hub_height
         As in :class:`LoadCase`, the same for every case.
+    **wind
+        ``wind_field``, ``turbulence_model``, ``shear_exponent``, ``grid_points`` of
+        :class:`LoadCase` (full-field TurbSim wind), the same for every case.
 
     Returns
     -------
     LoadCaseSet
         ``n_w * n_s`` cases ordered by mean wind (as given), then seed.
     """
+    unknown = sorted(set(wind) - set(_TURBSIM_FIELDS))
+    if unknown:
+        raise DFSMError(f"dlc16_set: unknown option(s) {unknown}; wind options are {list(_TURBSIM_FIELDS)}")
     winds = np.asarray(mean_winds, dtype=float)
     if winds.ndim != 1 or winds.size == 0:
         raise DimensionError(f"mean_winds must be a non-empty 1-D sequence; got shape {winds.shape}")
@@ -628,6 +693,7 @@ def dlc16_set(
             cases.append(LoadCase(
                 mean_wind=float(w), seed=s, duration=duration, dt=dt, transient=transient,
                 turbulence_class=turbulence_class, hs=hs, tp=tp, gamma=gamma, hub_height=hub_height,
+                **wind,
             ))
             weights.append(float(p) / n_s)
     return LoadCaseSet(tuple(cases), tuple(weights), float(weibull_k), float(weibull_mean))

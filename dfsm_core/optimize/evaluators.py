@@ -172,7 +172,7 @@ HF_BACKENDS: tuple[str, ...] = ("reference", "openfast", "external")
 #: the executable reports, for ``external``: ``"recorded"``).
 HF_OPTIONS: dict[str, tuple[str, ...]] = {
     "reference": (),
-    "openfast": ("deck", "executable", "time_limit_s", "version"),
+    "openfast": ("deck", "executable", "time_limit_s", "version", "initial_conditions"),
     "external": ("deck", "version"),
 }
 #: Controller values used for controller variables a point does not hold (the paper's x_init).
@@ -763,6 +763,12 @@ class ControllerEvaluator:
             if not (math.isfinite(t) and t > 0):
                 raise EvaluatorError(f"hf_options['time_limit_s'] must be a positive number of seconds; got {t!r}")
             out["time_limit_s"] = t
+        if opts.get("initial_conditions") is not None:
+            ic = opts["initial_conditions"]
+            if ic != "iea15":
+                raise EvaluatorError(f"hf_options['initial_conditions'] must be 'iea15' (ElastoDyn initial states "
+                                     f"near the IEA-15 UMaineSemi operating point of each mean wind) or null; got {ic!r}")
+            out["initial_conditions"] = ic
         if opts.get("version") is not None:
             v = str(opts["version"])
             if not v or len(v) > 24 or not all(ch.isalnum() or ch in "._-" for ch in v):
@@ -782,9 +788,12 @@ class ControllerEvaluator:
                 version = o.get("version")
                 if version is not None:
                     version = f"{version}+deck-{deck_fingerprint(o['deck'])[:12]}"
+                deck_options = {}
+                if o.get("initial_conditions") == "iea15":
+                    deck_options["initial_conditions"] = hf_backends.iea15_initial_conditions
                 self._backend_obj = hf_backends.OpenFASTBackend(
                     o["deck"], executable=o.get("executable"), time_limit_s=o.get("time_limit_s", 7200.0),
-                    discon_template=self.template, version=version, signals=None)
+                    discon_template=self.template, version=version, signals=None, deck_options=deck_options)
             elif self.hf_backend == "external":
                 self._backend_obj = hf_backends.ExternalBackend(o.get("deck"), version=o.get("version", "recorded"),
                                                                 discon_template=self.template)
@@ -824,18 +833,26 @@ class ControllerEvaluator:
     # ------------------------------------------------------------------ inputs
     def _load_inputs(self) -> dict:
         if self._inputs is None:
-            t_all, w_all, e_all = [], [], []
+            t_all, w_all, e_all, r_all = [], [], [], []
             for c in self.load_cases:
                 t, w, e = c.generate()
+                r = c.rotor_wind() if getattr(c, "wind_field", "uniform") == "turbsim" else None
                 if abs(self.dt - c.dt) > 1e-12:
                     tt = np.arange(0.0, c.duration + 1e-9 * self.dt, self.dt)
+                    if r is not None:
+                        r = np.interp(tt, t, r)
                     w, e, t = np.interp(tt, t, w), np.interp(tt, t, e), tt
                 t_all.append(t)
                 w_all.append(w)
                 e_all.append(e)
+                r_all.append(r)
             n_t = min(len(t) for t in t_all)
+            rotor = None
+            if any(r is not None for r in r_all):  # TurbSim cases: the field's own rotor average
+                rotor = np.array([(r if r is not None else rotor_averaged_wind(w, self.dt))[:n_t]
+                                  for r, w in zip(r_all, w_all)])
             self._inputs = {"time": t_all[0][:n_t], "wind": np.array([w[:n_t] for w in w_all]),
-                            "wave": np.array([e[:n_t] for e in e_all]), "wind_rotor_free": None}
+                            "wave": np.array([e[:n_t] for e in e_all]), "wind_rotor_free": rotor}
         return self._inputs
 
     def _env(self, n_points: int, wind_input: str | None) -> dict[str, np.ndarray]:

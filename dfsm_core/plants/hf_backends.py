@@ -445,6 +445,29 @@ class ReferenceBackend:
 
 
 # --------------------------------------------------------------------------- openfast
+#: Operating points of the IEA-15 on the VolturnUS-S in turbulent wind (the reference runs'
+#: initial states, ``../shared/data/openfast/manifest.json``, and the rated point): mean
+#: wind [m/s] -> (blade pitch [deg], rotor speed [rpm], surge [m], heave [m], pitch [deg]).
+IEA15_OPERATING_POINTS = {
+    10.75: (0.0, 7.56, 20.0, -0.14, 4.0),
+    12.0: (5.8, 7.56, 17.8, -0.12, 3.4),
+    14.0: (9.8, 7.56, 15.4, -0.08, 2.5),
+    16.0: (12.8, 7.56, 14.0, -0.07, 2.0),
+    18.0: (15.4, 7.56, 12.9, -0.06, 1.7),
+}
+
+
+def iea15_initial_conditions(load_case: LoadCase) -> dict[str, float]:
+    """ElastoDyn initial conditions near the IEA-15 UMaineSemi operating point at the load
+    case's mean wind (linear interpolation of :data:`IEA15_OPERATING_POINTS`, held outside
+    10.75-18 m/s): shortens the start-up transient of a run (surge period about 140 s)."""
+    winds = np.array(sorted(IEA15_OPERATING_POINTS))
+    table = np.array([IEA15_OPERATING_POINTS[w] for w in winds])
+    pitch, rpm, surge, heave, ptfm = (float(np.interp(load_case.mean_wind, winds, table[:, j])) for j in range(5))
+    return {"BlPitch(1)": pitch, "BlPitch(2)": pitch, "BlPitch(3)": pitch, "RotSpeed": rpm,
+            "PtfmSurge": surge, "PtfmHeave": heave, "PtfmPitch": ptfm}
+
+
 class OpenFASTBackend:
     """OpenFAST on a case deck written from a template deck for every design and load case.
 
@@ -478,7 +501,12 @@ class OpenFASTBackend:
     deck_options : mapping, optional
         Further keyword arguments of ``write_case_deck`` (``initial_conditions``,
         ``out_file_fmt``, ``dt_out``, ``vertical_shear``); ``initial_conditions`` may be a
-        callable ``load_case -> mapping`` (initial states depend on the mean wind).
+        callable ``load_case -> mapping`` (initial states depend on the mean wind), e.g.
+        :func:`iea15_initial_conditions`.
+
+    Load cases with ``wind_field="turbsim"`` are run on their TurbSim field (InflowWind
+    ``WindType 3``), taken from (or made once into) the current field store
+    (:func:`dfsm_core.turbsim.current_store`); uniform-wind cases as ``wind_mode`` says.
     """
 
     name = "openfast"
@@ -562,7 +590,17 @@ class OpenFASTBackend:
         options = dict(self.deck_options)
         if callable(options.get("initial_conditions")):
             options["initial_conditions"] = options["initial_conditions"](load_case)
-        deck = ofr.write_case_deck(template, case_dir, discon, load_case, self.rosco_lib, self.wind_mode,
+        wind_mode = self.wind_mode
+        if getattr(load_case, "wind_field", "uniform") == "turbsim" and wind_mode != "keep":
+            from ..turbsim import current_store
+
+            options.setdefault("turbsim_file", current_store().ensure(load_case))  # made once, then shared
+            options.setdefault("vertical_shear", load_case.shear_exponent)
+            wind_mode = "turbsim"
+        elif wind_mode == "turbsim" and "turbsim_file" not in options:
+            raise DFSMError(f"openfast backend: wind_mode 'turbsim' needs a load case with wind_field 'turbsim' "
+                            f"(this one has {getattr(load_case, 'wind_field', 'uniform')!r})")
+        deck = ofr.write_case_deck(template, case_dir, discon, load_case, self.rosco_lib, wind_mode,
                                    wave_mode=self.wave_mode, root_name=cid, content_key=key, **options)
         res = ofr.run_openfast(deck.fst, self.executable, self.time_limit_s, signals=self.signals,
                                cleanup=self.cleanup, version=self.version)

@@ -102,6 +102,7 @@ __all__ = [
     "find_openfast",
     "openfast_version",
     "run_openfast",
+    "run_process",
 ]
 
 log = logging.getLogger(__name__)
@@ -1110,6 +1111,46 @@ def _read_settings(fst: Path) -> dict:
     return out
 
 
+def run_process(argv: list[str], cwd: str | os.PathLike, log_path: str | os.PathLike, time_limit_s: float, *,
+                env: Mapping[str, str] | None = None) -> tuple[int | None, float, bool]:
+    """Start ``argv`` in ``cwd`` (console output to ``log_path``) and wait at most ``time_limit_s``.
+
+    The one place where OpenFAST and TurbSim processes are started and waited for. The
+    process runs in its own session; on the time limit its whole process group is killed.
+
+    Returns
+    -------
+    returncode : int or None
+        Exit status (None when killed on the time limit).
+    wall_s : float
+        Wall time [s].
+    timed_out : bool
+
+    Raises
+    ------
+    OSError
+        The process cannot be started.
+    """
+    t0 = _time.perf_counter()
+    with open(log_path, "wb") as log_fh:
+        proc = subprocess.Popen(list(argv), cwd=cwd, stdout=log_fh, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=dict(env) if env is not None else None,
+                                start_new_session=True)
+        try:
+            rc = proc.wait(timeout=time_limit_s)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, signal.SIGKILL)  # the group of the process started above
+            proc.wait()
+            return None, _time.perf_counter() - t0, True
+        except BaseException:  # interrupted (KeyboardInterrupt, worker shutdown): never leave it running
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            raise
+    return rc, _time.perf_counter() - t0, False
+
+
 def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | None = None,
                  time_limit_s: float = 7200.0, *, signals: Iterable[str] | None = None,
                  cleanup: bool = True, version: str | None = None, env: Mapping[str, str] | None = None,
@@ -1174,27 +1215,17 @@ def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | No
         if p.exists():
             p.unlink()
     log_path = fst.with_suffix(".log")
-    t0 = _time.perf_counter()
-    with open(log_path, "wb") as log_fh:
-        try:
-            proc = subprocess.Popen([str(exe), fst.name], cwd=fst.parent, stdout=log_fh,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    env=dict(env) if env is not None else None, start_new_session=True)
-        except OSError as exc:
-            raise OpenFASTError(f"{fst}: cannot start OpenFAST {exe} ({exc.strerror})", fst=str(fst)) from None
-        try:
-            rc = proc.wait(timeout=time_limit_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)  # the group of the process started above
-            proc.wait()
-            tail = _tail(log_path, log_lines)
-            _update_marker(case_dir, status="failed", error=f"time limit {time_limit_s:g} s")
-            raise OpenFASTTimeout(
-                f"{fst}: OpenFAST did not finish within {time_limit_s:g} s and was killed; "
-                f"case files kept; last lines of {log_path.name}:\n{tail}",
-                fst=str(fst), log_tail=tail, returncode=None) from None
-    wall = _time.perf_counter() - t0
+    try:
+        rc, wall, timed_out = run_process([str(exe), fst.name], fst.parent, log_path, time_limit_s, env=env)
+    except OSError as exc:
+        raise OpenFASTError(f"{fst}: cannot start OpenFAST {exe} ({exc.strerror})", fst=str(fst)) from None
+    if timed_out:
+        tail = _tail(log_path, log_lines)
+        _update_marker(case_dir, status="failed", error=f"time limit {time_limit_s:g} s")
+        raise OpenFASTTimeout(
+            f"{fst}: OpenFAST did not finish within {time_limit_s:g} s and was killed; "
+            f"case files kept; last lines of {log_path.name}:\n{tail}",
+            fst=str(fst), log_tail=tail, returncode=None)
 
     def fail(msg: str, rc_: int | None = rc) -> OpenFASTError:
         tail = _tail(log_path, log_lines)
