@@ -19,7 +19,7 @@ HF results are cached on disk (``--cache``, one JSON file per content key): a re
 (only points not yet run cost OpenFAST runs). Counts are per method (distinct HF points each
 method asked for), whatever the cache held.
 
-    python -m benchmarks.openfast_study [--duration 250] [--transient 50] [--max-evals 14]
+    python -m benchmarks.openfast_study [--duration 250] [--transient 50] [--max-evals 8]
 """
 from __future__ import annotations
 
@@ -165,7 +165,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--duration", type=float, default=250.0, help="run length incl. transient [s]")
     ap.add_argument("--transient", type=float, default=50.0)
     ap.add_argument("--grid", type=int, default=21, help="TurbSim grid points per side")
-    ap.add_argument("--max-evals", type=int, default=14, help="HF-only budget of distinct OpenFAST points")
+    ap.add_argument("--max-evals", type=int, default=8, help="HF-only budget of distinct OpenFAST points")
     ap.add_argument("--mf-max-hf", type=int, default=6)
     ap.add_argument("--lf-max-evals", type=int, default=80)
     ap.add_argument("--work", default=str(ROOT / ".dfsm" / "openfast_study"),
@@ -199,15 +199,30 @@ def main(argv=None) -> dict:
         print(f"TurbSim field {store.path(lc).name[:16]}... ({args.grid}x{args.grid}, {args.duration:g} s): "
               f"{'made in' if fresh else 'cached,'} {ts_s:.1f} s")
         child = None
-        if not args.serial:
+
+        def start_hf_only():
+            if args.serial:
+                return None
             cmd = [sys.executable, "-m", "benchmarks.openfast_study", "--part", "hf"] + [
                 a for a in (argv if argv is not None else sys.argv[1:]) if a != "--serial"]
-            child = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
 
+        if ev.cache.contains(ev.key(X_INIT)):  # HF only in a second process once x_init is in the shared cache
+            child = start_hf_only()
         # --- DFSM from the OpenFAST run at x_init (also the HF evaluation of x_init)
         t0 = time.perf_counter()
-        model, info = fit_dfsm_at(ev, X_INIT, fit={"margin": 0.01})
+        model_file = Path(args.work) / f"dfsm_x_init_{ev.key(X_INIT)[:16]}.dfsm.npz"
+        if model_file.is_file() and ev.cache.contains(ev.key(X_INIT)):  # a rerun: the fit of the cached run
+            from dfsm_core.dfsm import DFSM
+
+            model = DFSM.load(model_file)
+            info = {"hf_runs": 0, "hf_s": 0.0, "fit_s": 0.0, "result": ev.evaluate([X_INIT], "high")[0]}
+        else:
+            model, info = fit_dfsm_at(ev, X_INIT, fit={"margin": 0.01})
+            model.save(model_file)
         build_s = time.perf_counter() - t0
+        if child is None:
+            child = start_hf_only()
         mf_ev = ev.replace(model=model, keep_counts=True)
         init = info["result"].metrics
         lf_init = mf_ev.evaluate([X_INIT], "low")[0].metrics

@@ -35,10 +35,13 @@ Specification (YAML; every section but ``variables`` optional, defaults shown)::
       waves: {hs: 2.0, tp: 9.0, gamma: 3.3}
       weibull: {k: 2.0, mean: 10.0}
       seed_aggregate: mean      # mean | max over the seeds of a mean wind
+      wind: {field: uniform}    # uniform (hub-height series) | turbsim (full field, made once per case):
+                                #   {field: turbsim, turbulence_model: NTM, shear_exponent: 0.14, grid_points: 21}
     hf: {backend: reference, plant: {column_spacing: 51.75}}
                                 # reference (built-in stand-in plant) | openfast | external:
                                 #   backend: openfast, deck: IEA15.fst   # required: template deck
-                                #     executable: openfast, time_limit_s: 7200, version: null
+                                #     executable: openfast, time_limit_s: 7200, version: null,
+                                #     initial_conditions: null   # or iea15 (ElastoDyn states near the operating point)
                                 #   backend: external, deck: null, version: recorded
                                 # (openfast/external: no plant parameters, no plant variables,
                                 # no kind ccd: the deck is the plant)
@@ -82,7 +85,7 @@ import numpy as np
 from ._validation import DFSMError
 from .dfsm import DFSM
 from .identify import FitSpec, fit_dfsm, update_dfsm
-from .loadcases import LoadCaseSet, dlc16_set
+from .loadcases import LoadCase, LoadCaseSet, dlc16_set
 from .optimize.cache import EvaluationCache
 from .optimize.drivers import SINGLE_METHODS, SingleFidelityOptions, run_high, run_low, run_multifidelity
 from .optimize.evaluators import (
@@ -313,11 +316,12 @@ class LoadCaseSpec:
     weibull_k: float = 2.0
     weibull_mean: float = 10.0
     seed_aggregate: str = "mean"
+    wind: tuple = ()  # (name, value) pairs of LoadCase wind options: field, turbulence_model, shear_exponent, grid_points
 
     @classmethod
     def parse(cls, d: Any, path: str) -> "LoadCaseSpec":
         d = _mapping(d, path, ("mean_winds", "seeds", "duration", "transient", "dt", "turbulence_class", "waves",
-                               "weibull", "seed_aggregate"))
+                               "weibull", "seed_aggregate", "wind"))
         kw: dict[str, Any] = {}
         if "mean_winds" in d:
             w = _num_list(d["mean_winds"], f"{path}.mean_winds", positive=True)
@@ -352,6 +356,25 @@ class LoadCaseSpec:
             kw["weibull_mean"] = _num(wb["mean"], f"{path}.weibull.mean", positive=True)
         if "seed_aggregate" in d:
             kw["seed_aggregate"] = _str(d["seed_aggregate"], f"{path}.seed_aggregate", ("mean", "max"))
+        wind = _mapping(d.get("wind"), f"{path}.wind", ("field", "turbulence_model", "shear_exponent", "grid_points"))
+        if wind:
+            w: dict[str, Any] = {"wind_field": _str(wind.get("field", "uniform"), f"{path}.wind.field",
+                                                    ("uniform", "turbsim"))}
+            if "turbulence_model" in wind:
+                w["turbulence_model"] = _str(wind["turbulence_model"], f"{path}.wind.turbulence_model",
+                                             ("NTM", "1ETM", "2ETM", "3ETM"))
+            if "shear_exponent" in wind:
+                w["shear_exponent"] = _num(wind["shear_exponent"], f"{path}.wind.shear_exponent")
+            if "grid_points" in wind:
+                w["grid_points"] = _int(wind["grid_points"], f"{path}.wind.grid_points", 3)
+            if w["wind_field"] != "turbsim" and len(w) > 1:
+                raise _err(f"{path}.wind", f"{sorted(set(wind) - {'field'})} apply to field 'turbsim' only")
+            for k, v in w.items():
+                try:
+                    LoadCase(mean_wind=10.0, seed=1, **{k: v}) if k != "wind_field" else None
+                except DFSMError as exc:
+                    raise _err(f"{path}.wind.{k.replace('wind_field', 'field')}", str(exc)) from None
+            kw["wind"] = tuple(sorted(w.items()))
         spec = cls(**kw)
         if spec.transient >= spec.duration:
             raise _err(f"{path}.transient", f"{spec.transient:g} s must be below duration {spec.duration:g} s")
@@ -372,7 +395,8 @@ class LoadCaseSpec:
                          self.weibull_k, self.weibull_mean,
                          transient=self.transient if transient is None else transient,
                          turbulence_class=self.turbulence_class, hs=self.hs, tp=self.tp, gamma=self.gamma,
-                         edges=None if len(winds) > 1 else [max(winds[0] - 1.0, 0.0), winds[0] + 1.0])
+                         edges=None if len(winds) > 1 else [max(winds[0] - 1.0, 0.0), winds[0] + 1.0],
+                         **dict(self.wind))
 
     def seed_table(self) -> list[list[int]]:
         """Seeds of every mean wind (as :func:`dlc16_set` derives them)."""
@@ -686,7 +710,8 @@ class StudySpec:
         constraints = tuple(ConstraintSpec.parse(c, f"constraints[{i}]") for i, c in enumerate(raw_con))
         load_cases = LoadCaseSpec.parse(d.get("load_cases"), "load_cases")
         # hf, controller
-        hf = _mapping(d.get("hf"), "hf", ("backend", "plant", "deck", "executable", "time_limit_s", "version"))
+        hf = _mapping(d.get("hf"), "hf", ("backend", "plant", "deck", "executable", "time_limit_s", "version",
+                                          "initial_conditions"))
         backend = _str(hf.get("backend", "reference"), "hf.backend", HF_BACKENDS)
         plant_raw = _mapping(hf.get("plant"), "hf.plant", PLANT_VARIABLE_NAMES)
         plant = {k: _num(v, f"hf.plant.{k}", positive=k == "column_spacing") for k, v in plant_raw.items()}
@@ -744,7 +769,8 @@ class StudySpec:
                            "turbulence_class": lc.turbulence_class,
                            "waves": {"hs": lc.hs, "tp": lc.tp, "gamma": lc.gamma},
                            "weibull": {"k": lc.weibull_k, "mean": lc.weibull_mean},
-                           "seed_aggregate": lc.seed_aggregate},
+                           "seed_aggregate": lc.seed_aggregate,
+                           **({"wind": {k.replace("wind_field", "field"): v for k, v in lc.wind}} if lc.wind else {})},
             "hf": {"backend": self.hf_backend, "plant": dict(self.plant), **dict(self.hf_options)},
             "controller": {"template": None if self.template is None else str(self.template),
                            "dt": self.controller_dt, "low": self.low_controller},
@@ -777,7 +803,8 @@ class StudySpec:
 
 
 _HF_OPTION_BACKENDS = {"deck": ("openfast", "external"), "executable": ("openfast",),
-                       "time_limit_s": ("openfast",), "version": ("openfast", "external")}
+                       "time_limit_s": ("openfast",), "version": ("openfast", "external"),
+                       "initial_conditions": ("openfast",)}
 
 
 def _hf_options(hf: Mapping, backend: str, base: Path | None) -> dict:
@@ -805,6 +832,8 @@ def _hf_options(hf: Mapping, backend: str, base: Path | None) -> dict:
         out["deck"] = str(deck.resolve())
     if hf.get("executable") is not None:
         out["executable"] = _str(hf["executable"], "hf.executable")
+    if hf.get("initial_conditions") is not None:
+        out["initial_conditions"] = _str(hf["initial_conditions"], "hf.initial_conditions", ("iea15",))
     if hf.get("time_limit_s") is not None:
         out["time_limit_s"] = _num(hf["time_limit_s"], "hf.time_limit_s", positive=True)
     if hf.get("version") is not None:

@@ -32,7 +32,7 @@ import logging
 import threading
 
 from celery import Celery
-from celery.signals import worker_process_init, worker_ready, worker_shutdown
+from celery.signals import celeryd_after_setup, worker_process_init, worker_ready, worker_shutdown
 from kombu import Queue
 
 from service.config import get_settings
@@ -141,3 +141,64 @@ def _fresh_connections(**kwargs) -> None:
     tasks.reset_context()
 
 
+
+
+# ----------------------------------------------------------------------------- OpenFAST check
+def check_openfast(executable: str | None = None) -> str | None:
+    """Check the OpenFAST a ``hifi`` worker would run; returns its version (None: none configured).
+
+    ``executable`` (default ``$DFSM_OPENFAST``) is *configured*: it must exist and answer
+    ``-v`` with a version banner, else :class:`RuntimeError` says what is wrong. Without a
+    configured one, ``openfast`` on PATH is checked the same way when present; when absent the
+    worker only logs that ``openfast``-backend studies will fail (it may serve ``reference``
+    studies alone).
+    """
+    import os
+    import shutil
+    import subprocess
+
+    from dfsm_core.plants.openfast_runner import _VERSION
+
+    exe = executable or os.environ.get("DFSM_OPENFAST") or None
+    configured = exe is not None
+    if exe is None:
+        exe = shutil.which("openfast")
+        if exe is None:
+            logger.warning("no OpenFAST: DFSM_OPENFAST is unset and 'openfast' is not on PATH; HF tasks of "
+                           "studies with hf.backend 'openfast' will fail unless their spec names hf.executable")
+            return None
+    where = "DFSM_OPENFAST" if configured else "PATH"
+    path = exe if os.sep in exe else shutil.which(exe)
+    if path is None or not os.path.isfile(path) or not os.access(path, os.X_OK):
+        raise RuntimeError(f"OpenFAST executable {exe!r} ({where}) not found or not executable: mount it into the "
+                           "worker (or add it to the image) and point DFSM_OPENFAST at it")
+    try:
+        proc = subprocess.run([path, "-v"], capture_output=True, timeout=120, stdin=subprocess.DEVNULL)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise RuntimeError(f"OpenFAST executable {path} ({where}) cannot run '-v': {exc}") from None
+    text = (proc.stdout + proc.stderr).decode("latin-1")
+    m = _VERSION.search(text)
+    if proc.returncode != 0 or m is None:
+        tail = "\n".join(text.strip().splitlines()[-8:]) or "(no output)"
+        raise RuntimeError(f"OpenFAST executable {path} ({where}) fails '-v' (exit status {proc.returncode}, "
+                           f"no version banner); missing shared libraries? Its output:\n{tail}")
+    logger.info("OpenFAST %s at %s", m.group(1), path)
+    return m.group(1)
+
+
+@celeryd_after_setup.connect
+def _check_openfast_at_start(sender=None, instance=None, **kwargs) -> None:
+    try:
+        names = set(instance.app.amqp.queues.consume_from) if instance is not None else set()
+    except Exception:  # noqa: BLE001
+        names = set()
+    if names and HIFI not in names:
+        return
+    try:
+        check_openfast()
+    except RuntimeError as exc:
+        logger.critical("worker start refused: %s", exc)
+        import sys
+
+        print(f"dfsm worker: {exc}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None

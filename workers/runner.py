@@ -702,7 +702,8 @@ def run_lofi(ctx: Context, study_id: int, seq: int) -> str:
         ctx.dispatcher.advance(study_id)
         return "stale request"
     try:
-        with _Heartbeat(ctx, _heartbeat_claim(study_id, me), f"study {study_id} LF work {seq}"):
+        with _Heartbeat(ctx, _heartbeat_claim(study_id, me), f"study {study_id} LF work {seq}"), \
+                team_fields(ctx, snap.team_id):
             _fault("lofi", study_id=study_id, kind=pend["kind"])
             if pend["kind"] == "fit":
                 reply = {"seq": seq, "model": _fit(ctx, study_id, snap, env)}
@@ -821,6 +822,16 @@ def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping) ->
 
 
 # ----------------------------------------------------------------------------- hifi
+def team_fields(ctx: Context, team_id: int):
+    """The team's TurbSim field store for the block (``<artifacts>/turbsim/team-<id>/``):
+    every study of a team shares its fields (made once per load case and TurbSim version)."""
+    from dfsm_core import turbsim
+
+    if ctx.artifacts is None:
+        return contextlib.nullcontext(turbsim.current_store())
+    return turbsim.use_store(turbsim.FieldStore(ctx.artifacts.root / "turbsim" / f"team-{int(team_id)}"))
+
+
 def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = False) -> str:
     """Run one HF evaluation row (a point at one load case) for ``study_id``; idempotent."""
     me = f"hifi@{ctx.worker}"
@@ -859,7 +870,8 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
                     workdir = (stack.enter_context(ctx.artifacts.staging()) if ctx.artifacts is not None
                                else stack.enter_context(tempfile.TemporaryDirectory(prefix="dfsm-hf-")))
                     try:
-                        result = plan.run_hf_case(point, load_case, workdir=str(workdir))
+                        with team_fields(ctx, team_id):
+                            result = plan.run_hf_case(point, load_case, workdir=str(workdir))
                     except Exception as exc:  # noqa: BLE001 - a simulation error fails this row alone
                         if type(exc).__name__ in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
                             result = CaseOutcome.fail(f"time limit exceeded ({ctx.config.hf_time_limit_s:g} s)")

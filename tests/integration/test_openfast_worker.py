@@ -1,0 +1,150 @@
+"""The real OpenFAST v5 (``../shared/bin``) through real Celery ``hifi`` workers.
+
+- A multi-fidelity study on the ``openfast`` backend with a TurbSim full-field load case: the
+  workers make the team's field once, run OpenFAST on it (InflowWind WindType 3), fit the
+  study's own DFSM from the run it ordered and run the trust region with OpenFAST as HF; the
+  evaluations hold the runs' metrics and outputs.
+- OpenFAST failures (a deck OpenFAST refuses, the time limit) become ``failed`` evaluations
+  whose reason quotes OpenFAST's own console output.
+- A worker whose configured OpenFAST is missing or fails ``-v`` refuses to start, saying why.
+
+Cases are short (40 s simulated at most); the test takes 2-4 minutes on a loaded 2-core machine.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from service.db.models import Study
+from service.db.session import session_scope
+
+from .test_worker import (  # noqa: F401 - fixtures
+    ROOT,
+    Worker,
+    api,
+    new_team,
+    poll,
+    redis_prefix,
+    stack,
+    study_rows,
+    submit,
+)
+
+pytestmark = pytest.mark.shared_data
+
+VARS = [{"name": "omega_pc", "lower": 0.1, "upper": 0.3, "x0": 0.18},
+        {"name": "zeta_pc", "lower": 0.6, "upper": 3.0, "x0": 2.2}]
+
+
+def _spec(deck, exe, **hf):
+    return {
+        "name": "openfast_mf", "kind": "controller", "fidelity": "multi", "variables": VARS,
+        "objectives": ["del_t"], "constraints": [{"name": "overspeed_ratio", "upper": 1.25}],
+        "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 40, "transient": 10,
+                       "wind": {"field": "turbsim", "grid_points": 5}},
+        "hf": {"backend": "openfast", "deck": str(deck), "executable": str(exe), "time_limit_s": 900,
+               "initial_conditions": "iea15", **hf},
+        "dfsm": {"build": {"fit": {"transient": 10, "min_duration": 30, "margin": 0.01}}},
+        "optimizer": {"trust_region": {"max_iter": 1, "lf_maxiter": 3, "lf_fd_scheme": "forward"}, "max_hf": 2},
+    }
+
+
+def test_openfast_study_fits_its_dfsm_and_runs_mf_through_celery(stack, api, openfast_deck, openfast_exe,
+                                                                  turbsim_exe):
+    team_id, h = new_team(stack, "openfast")
+    w = Worker(stack, DFSM_TURBSIM=turbsim_exe, DFSM_OPENFAST=openfast_exe)
+    try:
+        sid = submit(api, h, _spec(openfast_deck, openfast_exe))
+        body = poll(api, h, sid, timeout=900)
+    finally:
+        w.stop()
+    assert body["status"] == "done", (body.get("error"), body["progress"])
+    rows = study_rows(stack, sid)
+    hf = [r for r in rows if r.fidelity == "high"]
+    assert hf, "the study ordered no HF run"
+    for r in hf:
+        assert r.backend == "openfast" and r.state == "done", (r.state, r.reason)
+        assert r.backend_version.startswith("openfast-5.0.0+deck-"), r.backend_version
+        assert r.load_case["wind_field"] == "turbsim" and r.load_case["grid_points"] == 5
+        assert 1e7 < r.metrics["del"] < 1e10 and 0.8 < r.metrics["overspeed_ratio"] < 1.5, r.metrics
+        assert {"timeseries", "output", "log"} <= set(r.artifacts), r.artifacts
+        out = stack["artifacts"] / r.artifacts["output"]
+        assert out.suffix == ".outb" and out.stat().st_size > 10_000
+        log = (stack["artifacts"] / r.artifacts["log"]).read_text(errors="replace")
+        assert "OpenFAST terminated normally" in log
+    # the DFSM of the study was fitted on the OpenFAST run it ordered at x0
+    with session_scope(stack["sessions"]) as s:
+        st = s.get(Study, sid)
+        assert st.model_id is not None, "the study fitted no DFSM"
+        n_lf = st.progress["optimum"]["n_lf"]
+    assert n_lf > 0
+    # the team's TurbSim field was made once and kept as an artifact
+    fields = list((stack["artifacts"] / "turbsim" / f"team-{team_id}").glob("*.bts"))
+    assert len(fields) == 1, fields
+
+
+def _bad_deck(src_fst: Path, tmp: Path) -> Path:
+    """A copy of the deck (links) whose ElastoDyn file OpenFAST refuses (NumBl = 7)."""
+    src_root = src_fst.parents[1]
+    dst_root = tmp / "deck"
+    for d in src_root.iterdir():
+        if d.is_dir():
+            (dst_root / d.name).mkdir(parents=True, exist_ok=True)
+            for f in d.iterdir():
+                os.symlink(f, dst_root / d.name / f.name)
+    ed = dst_root / src_fst.parent.name / "IEA-15-240-RWT-UMaineSemi_ElastoDyn.dat"
+    text = ed.read_text()
+    ed.unlink()
+    ed.write_text("".join("          7   NumBl       - Number of blades (-)\n" if " NumBl " in ln else ln
+                          for ln in text.splitlines(True)))
+    return dst_root / src_fst.parent.name / src_fst.name
+
+
+def _high(deck, exe, **hf):
+    return {"name": "openfast_fail", "kind": "controller", "fidelity": "high", "variables": VARS,
+            "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 20, "transient": 5},
+            "hf": {"backend": "openfast", "deck": str(deck), "executable": str(exe), **hf},
+            "optimizer": {"single": {"max_evals": 1}}}
+
+
+def test_openfast_failures_become_failed_evaluations_with_openfast_s_message(stack, api, openfast_deck,
+                                                                             openfast_exe, tmp_path):
+    team_id, h = new_team(stack, "openfast-fail")
+    bad = _bad_deck(openfast_deck, tmp_path)
+    w = Worker(stack, DFSM_OPENFAST=openfast_exe)
+    try:
+        sid_bad = submit(api, h, _high(bad, openfast_exe, time_limit_s=300))
+        sid_slow = submit(api, h, _high(openfast_deck, openfast_exe, time_limit_s=4))
+        bodies = [poll(api, h, sid, timeout=600) for sid in (sid_bad, sid_slow)]
+    finally:
+        w.stop()
+    for b in bodies:
+        assert b["status"] in ("done", "failed"), b
+    (bad_row,) = [r for r in study_rows(stack, sid_bad) if r.fidelity == "high"]
+    assert bad_row.state == "failed"
+    assert "OpenFASTError" in bad_row.reason and "exited with status" in bad_row.reason, bad_row.reason
+    assert "FAST_InitializeAll" in bad_row.reason and "Aborting OpenFAST" in bad_row.reason, bad_row.reason
+    assert bad_row.metrics is None or all(v is None for v in (bad_row.metrics or {}).values())
+    (slow_row,) = [r for r in study_rows(stack, sid_slow) if r.fidelity == "high"]
+    assert slow_row.state == "failed"
+    assert "OpenFASTTimeout" in slow_row.reason and "did not finish within 4 s" in slow_row.reason, slow_row.reason
+
+
+@pytest.mark.parametrize("exe, message", [
+    ("/nonexistent/openfast", "not found or not executable"),
+    ("/bin/false", "fails '-v'"),
+])
+def test_hifi_worker_refuses_to_start_with_a_broken_openfast(stack, exe, message, shared_data):
+    env = {**stack["env"], "DFSM_OPENFAST": exe}
+    proc = subprocess.run(
+        [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "-Q", "hifi", "-c", "1",
+         "--pool=solo", "-n", f"check{time.monotonic_ns()}@%h", "--without-mingle", "--without-gossip"],
+        cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=120)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0, out[-2000:]
+    assert "dfsm worker: OpenFAST executable" in out and message in out and "DFSM_OPENFAST" in out, out[-2000:]
