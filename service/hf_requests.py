@@ -180,6 +180,9 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
     if problems:
         raise UploadError(f"upload for HF request {request_id} rejected, nothing accepted:\n  " + "\n  ".join(problems))
 
+    reused = _content_used_elsewhere(session, team_id, [(row, staged) for row, _, _, staged in scored])
+    if reused:
+        raise UploadError(f"upload for HF request {request_id} rejected, nothing accepted:\n  " + "\n  ".join(reused))
     uploads = []
     for row, res, _, staged in scored:
         ext = staged.filename[staged.filename.rfind("."):].lower()
@@ -211,6 +214,44 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
     logger.info("HF request %s answered: %d file(s)", req.id, len(uploads))
     session.refresh(req)
     return req, studies_ready(session, team_id, ids)
+
+
+def _content_used_elsewhere(session: Session, team_id: int, pairs) -> list[str]:
+    """Files whose exact content already answers an HF evaluation of another design point (or
+    of another case) of the team: one OpenFAST run cannot be the run of two design points."""
+    from .artifacts import ArtifactStore as _AS
+
+    names = {}
+    for row, staged in pairs:
+        ext = staged.filename[staged.filename.rfind("."):].lower()
+        names[_AS.content_name("hf_outputs", staged.sha256, ext)] = (row, staged)
+    if not names:
+        return []
+    problems = []
+    q = select(Evaluation).where(Evaluation.team_id == team_id, Evaluation.backend == "external",
+                                 Evaluation.state == EvalState.DONE.value)
+    for other in session.scalars(q):
+        art = (other.artifacts or {}).get("output")
+        hit = names.get(art)
+        if hit is None:
+            continue
+        row, staged = hit
+        if other.id == row.id:
+            continue
+        if other.design_point != row.design_point:
+            problems.append(f"{staged.filename}: the same file (sha256 {staged.sha256[:12]}...) already answers "
+                            f"evaluation {other.id} at another design point ({other.design_point}); one OpenFAST run "
+                            "cannot be the run of two design points")
+        else:
+            problems.append(f"{staged.filename}: the same file (sha256 {staged.sha256[:12]}...) already answers "
+                            f"evaluation {other.id} (another load case)")
+    # the same content twice in this upload (two cases of the request)
+    by_sha: dict[str, str] = {}
+    for row, staged in pairs:
+        if staged.sha256 in by_sha:
+            problems.append(f"{staged.filename}: the same file as {by_sha[staged.sha256]} (one run per case)")
+        by_sha.setdefault(staged.sha256, staged.filename)
+    return problems
 
 
 def studies_of(session: Session, study_ids: Iterable[int]) -> Mapping[int, str]:

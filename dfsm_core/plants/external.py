@@ -21,15 +21,15 @@ Bundle (:func:`make_request_bundle`)::
 (``controller``, ``plant``), the backend name and version, the expected output channels
 (``signals``: canonical name, OpenFAST channel names, unit), the upload rule, and per case
 ``case_id``, ``content_key`` (the evaluation's cache key), ``load_case_key``, ``load_case``
-(its full description), ``run_name`` (``U<mean wind>_S<wind seed>``, e.g. ``U14_S14001``:
-the run the case is, in the naming of the reference OpenFAST runs, whose wave seed is the
-wind seed + 500000), ``expected_files`` (``<case_id>.outb`` or ``<case_id>.out``: the names
+(its full description), ``run_name`` (``U<mean wind>_W<wind seed>``, e.g. ``U14_W14001``, or
+``_F`` for a TurbSim full field; never the reference runs' ``U14_S14001``), ``expected_files`` (``<case_id>.outb`` or ``<case_id>.out``: the names
 OpenFAST itself writes when it runs ``<case_id>.fst``) and where its deck and inputs are in
 the bundle.
 
 Upload (:func:`accept_upload`): every file must be named as a case expects, hold every
 expected channel, be a complete, finite, readable OpenFAST output covering the case's
-duration, and (by default) have a mean ``Wind1VelX`` close to the case's mean wind. All
+duration, have a mean ``Wind1VelX`` close to the case's mean wind, and show the bundle's
+inputs of its case (wind and wave elevation correlated, same mean: :func:`check_inputs`). All
 files are checked before anything is returned: one bad file rejects the whole upload, with
 one message naming every bad file and why.
 """
@@ -118,10 +118,78 @@ def _as_cases(load_cases) -> list[LoadCase]:
 
 
 def run_name(load_case: LoadCase) -> str:
-    """``U<mean wind>_S<wind seed>`` (``U14_S14001``): the run a load case is, named as the
-    reference OpenFAST runs are (TurbSim seed ``seed``, wave seed ``wave_seed``)."""
+    """``U<mean wind>_W<wind seed>`` (uniform wind) or ``U<mean wind>_F<wind seed>`` (TurbSim
+    full field): the run a load case is. Never ``U14_S14001``, the names of the reference
+    OpenFAST runs (TurbSim runs of another input file: a bundle's case is not one of them)."""
+    from .hf_backends import wind_letter
+
     wind = f"{load_case.mean_wind:g}".replace(".", "p")
-    return f"U{wind}_S{load_case.seed}"
+    return f"U{wind}_{wind_letter(load_case)}{load_case.seed}"
+
+
+#: Provenance tolerances of :func:`check_inputs`: the uploaded run's wind and waves against
+#: the bundle's inputs of its case, over the analysed part (after the transient).
+PROVENANCE = {
+    "wind_corr": 0.95,        # Wind1VelX (fixed point at hub height) vs the case's hub series
+    "wind_mean_rel": 0.02,    # |mean difference| / mean wind
+    "rotor_corr": 0.7,        # RtVAvgxh (relative to the moving rotor) vs the free rotor average
+    "rotor_mean_rel": 0.05,
+    "wave_corr": 0.9,         # Wave1Elev (with SeaState's second-order terms) vs the elevation given
+    "wave_mean_std": 0.2,     # |mean difference| / std of the given elevation
+}
+
+
+def check_inputs(ts, load_case: LoadCase, name: str) -> list[str]:
+    """Does the run ``ts`` show the bundle's inputs of ``load_case``? Problems (empty: yes).
+
+    The wind: ``Wind1VelX`` (canonical ``wind``) against the case's hub-height series, or,
+    without it, ``RtVAvgxh`` (``wind_rotor``) against the wind the rotor sees (uniform wind:
+    the hub series; TurbSim: the field's rotor average; RtVAvgxh is relative to the moving
+    rotor, hence the looser tolerance); the
+    waves: ``Wave1Elev`` (``wave``) against the case's elevation. Each must correlate and
+    have the same mean within :data:`PROVENANCE` over ``transient..duration``; a file made
+    for another case, seed or sea (or not from these inputs at all) fails.
+    """
+    t, wind, wave = load_case.generate()
+    keep = t >= load_case.transient
+    tk = t[keep]
+    if tk.size < 10 or ts.time[0] > tk[0] + 1e-6 or ts.time[-1] < tk[-1] - 1e-6:
+        return []  # coverage is checked (and reported) elsewhere
+    out = []
+
+    def corr(a, b) -> float:
+        if np.std(a) == 0 or np.std(b) == 0:
+            return 0.0
+        return float(np.corrcoef(a, b)[0, 1])
+
+    tol = PROVENANCE
+    if "wind" in ts:
+        got = np.interp(tk, ts.time, ts["wind"])
+        ref = wind[keep]
+        c, dm = corr(got, ref), abs(got.mean() - ref.mean()) / ref.mean()
+        if c < tol["wind_corr"] or dm > tol["wind_mean_rel"]:
+            out.append(f"{name}: channel Wind1VelX does not match the bundle's wind of this case (correlation "
+                       f"{c:.3f}, needs >= {tol['wind_corr']}; mean {got.mean():.3f} vs {ref.mean():.3f} m/s, needs "
+                       f"within {100 * tol['wind_mean_rel']:g} %): a run of other inputs?")
+    elif "wind_rotor" in ts:
+        got = np.interp(tk, ts.time, ts["wind_rotor"])
+        rot = load_case.rotor_wind()  # uniform wind: the whole rotor sees the hub series
+        ref = (rot if rot is not None else wind)[keep]
+        c, dm = corr(got, ref), abs(got.mean() - ref.mean()) / ref.mean()
+        if c < tol["rotor_corr"] or dm > tol["rotor_mean_rel"]:
+            out.append(f"{name}: channel RtVAvgxh does not match the bundle's wind of this case (correlation "
+                       f"{c:.3f}, needs >= {tol['rotor_corr']}; mean {got.mean():.3f} vs {ref.mean():.3f} m/s, needs "
+                       f"within {100 * tol['rotor_mean_rel']:g} %): a run of other inputs?")
+    if "wave" in ts:
+        got = np.interp(tk, ts.time, ts["wave"])
+        ref = wave[keep]
+        c = corr(got, ref)
+        dm = abs(got.mean() - ref.mean()) / max(ref.std(), 1e-9)
+        if c < tol["wave_corr"] or dm > tol["wave_mean_std"]:
+            out.append(f"{name}: channel Wave1Elev does not match the bundle's wave elevation of this case "
+                       f"(correlation {c:.3f}, needs >= {tol['wave_corr']}; mean difference {dm:.2f} std, needs "
+                       f"<= {tol['wave_mean_std']}): a run of other waves (WaveMod 5 with the bundle's .Elev)?")
+    return out
 
 
 def _signal_entries(signals: Iterable[str] | None) -> list[dict]:
@@ -404,7 +472,8 @@ def expected_files(manifest: Mapping | str | os.PathLike) -> dict[str, str]:
 
 
 def accept_upload(manifest: Mapping | str | os.PathLike, uploaded_files: Mapping[str, str | os.PathLike], *,
-                  require_all: bool = False, wind_tolerance: float | None = 0.05) -> dict[str, CaseResult]:
+                  require_all: bool = False, wind_tolerance: float | None = 0.05,
+                  provenance: bool = True) -> dict[str, CaseResult]:
     """Validate uploaded OpenFAST output files and turn them into results (all or nothing).
 
     Parameters
@@ -419,6 +488,9 @@ def accept_upload(manifest: Mapping | str | os.PathLike, uploaded_files: Mapping
     wind_tolerance : float or None
         Largest relative difference between the file's mean ``Wind1VelX`` and the case's
         mean wind (catches a file uploaded under the wrong case name); None skips it.
+    provenance : bool
+        Also require the file's wind and wave elevation to match the bundle's inputs of its
+        case (:func:`check_inputs`, tolerances :data:`PROVENANCE`).
 
     Returns
     -------
@@ -476,6 +548,11 @@ def accept_upload(manifest: Mapping | str | os.PathLike, uploaded_files: Mapping
             if abs(mean - lc.mean_wind) > wind_tolerance * lc.mean_wind:
                 problems.append(f"{name} (case {cid}): channel Wind1VelX has mean {mean:.3g} m/s; the case's mean "
                                 f"wind is {lc.mean_wind:g} m/s (a file of another case?)")
+                continue
+        if provenance:
+            bad = check_inputs(ts, lc, f"{name} (case {cid})")
+            if bad:
+                problems.extend(bad)
                 continue
         ts.meta.update({"case_id": cid, "request_id": m["request_id"], "upload_name": name})
         results[case["content_key"]] = CaseResult(

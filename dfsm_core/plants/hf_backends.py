@@ -276,7 +276,7 @@ def case_content_key(design: Mapping[str, Any] | None, load_case: LoadCase, back
 
 
 def case_name(load_case: LoadCase, key: str | None = None) -> str:
-    """A short, file-name-safe name of a case: ``U14_S14001_<10 hex of key>``.
+    """A short, file-name-safe name of a case: ``U14_W14001_<10 hex of key>`` (:func:`wind_letter`).
 
     Parameters
     ----------
@@ -286,7 +286,15 @@ def case_name(load_case: LoadCase, key: str | None = None) -> str:
     """
     key = key or load_case.key()
     wind = f"{load_case.mean_wind:g}".replace(".", "p").replace("-", "m")
-    return f"U{wind}_S{load_case.seed}_{key[:10]}"
+    return f"U{wind}_{wind_letter(load_case)}{load_case.seed}_{key[:10]}"
+
+
+def wind_letter(load_case: LoadCase) -> str:
+    """``"W"`` for a uniform-wind case (this library's Kaimal hub-height series), ``"F"`` for a
+    TurbSim full field made by :mod:`dfsm_core.turbsim`: never ``"S"``, the letter of the
+    reference OpenFAST runs (``U14_S14001``: TurbSim seed 14001 of another input file), so that
+    a case is never mistaken for one of them."""
+    return "F" if getattr(load_case, "wind_field", "uniform") == "turbsim" else "W"
 
 
 def _package_version(dist: str) -> str:
@@ -673,14 +681,15 @@ class ExternalBackend:
         return self.request_cases(design, [load_case], workdir)
 
     def accept_uploads(self, request, files: Mapping[str, str | os.PathLike], *,
-                       require_all: bool = False) -> dict[str, CaseResult]:
+                       require_all: bool = False, provenance: bool = True) -> dict[str, CaseResult]:
         """Validate uploaded files of a request: content key -> result (all or nothing)."""
         from . import external
 
         manifest = request.manifest if isinstance(request, HFRequestBundle) else request
-        return external.accept_upload(manifest, files, require_all=require_all)
+        return external.accept_upload(manifest, files, require_all=require_all, provenance=provenance)
 
-    def accept_upload(self, request, files: Mapping[str, str | os.PathLike]) -> CaseResult:
+    def accept_upload(self, request, files: Mapping[str, str | os.PathLike], *,
+                      provenance: bool = True) -> CaseResult:
         """Validate the uploaded output of a one-case request and return its result.
 
         Raises
@@ -689,7 +698,7 @@ class ExternalBackend:
             The file is missing, misnamed or invalid (see
             :func:`~dfsm_core.plants.external.accept_upload`).
         """
-        out = self.accept_uploads(request, files, require_all=True)
+        out = self.accept_uploads(request, files, require_all=True, provenance=provenance)
         if len(out) != 1:
             raise DFSMError(f"accept_upload: the request holds {len(out)} cases; use accept_uploads()")
         return next(iter(out.values()))

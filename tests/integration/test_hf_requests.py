@@ -24,6 +24,8 @@ from sqlalchemy import select
 
 from service.db.models import Evaluation, HFRequest
 
+from tests.fixtures.stand_in_runs import stand_in_run
+
 from .conftest import TEST_PEPPER, row_counts, stored_files
 from .test_worker import api, redis_prefix, stack, workers  # noqa: F401 - fixtures of the Celery test
 
@@ -68,9 +70,10 @@ def pending_request(client, h, sid, not_in=()) -> dict:
     return r.json()
 
 
-def answer_files(req: dict, openfast_dir: Path) -> list:
-    """The recorded run of every case, sent under the name the case expects."""
-    return [("files", (c["expected_files"][0], (openfast_dir / f"{c['run_name']}.outb").read_bytes()))
+def answer_files(req: dict, openfast_dir: Path | None = None) -> list:
+    """A stand-in run of every case on its own inputs (reference plant, ``tests/fixtures/
+    stand_in_runs.py``), sent under the ``.out`` name the case expects."""
+    return [("files", (c["expected_files"][1], stand_in_run(c, req["design"]["controller"]).read_bytes()))
             for c in req["cases"]]
 
 
@@ -114,7 +117,7 @@ def test_external_study_waits_for_uploads_resumes_and_finishes(client, settings,
     assert req["status"] == "pending" and req["study_id"] == sid and req["study_status"] == "awaiting_hf"
     assert req["design"]["controller"] == {"omega_pc": 0.18, "zeta_pc": 2.2, "Fl_Kp": -4.9, "ptfm_freq": 0.2}
     assert req["backend"] == {"name": "external", "version": "openfast-5.0.0"}
-    assert [c["run_name"] for c in req["cases"]] == ["U12_S12001", "U14_S14001"]
+    assert [c["run_name"] for c in req["cases"]] == ["U12_W12001", "U14_W14001"]  # not the reference runs' names
     assert [(c["seed"], c["wave_seed"], c["duration"], c["transient"]) for c in req["cases"]] == [
         (12001, 512001, 400.0, 100.0), (14001, 514001, 400.0, 100.0)]
     assert all(c["state"] == "pending" and c["expected_files"] == [f"{c['case_id']}.outb", f"{c['case_id']}.out"]
@@ -155,12 +158,12 @@ def test_external_study_waits_for_uploads_resumes_and_finishes(client, settings,
     assert r.status_code == 200, r.text
     answered = r.json()
     assert answered["status"] == "uploaded" and answered["uploaded_at"] is not None
-    assert [u["file"] for u in answered["uploads"]] == [c["expected_files"][0] for c in req["cases"]]
+    assert [u["file"] for u in answered["uploads"]] == [c["expected_files"][1] for c in req["cases"]]
     assert [u["evaluation_id"] for u in answered["uploads"]] == [c["evaluation_id"] for c in req["cases"]]
     assert all(c["state"] == "done" for c in answered["cases"])
-    for u, run in zip(answered["uploads"], ("U12_S12001", "U14_S14001")):
+    for u, c in zip(answered["uploads"], req["cases"]):
         stored = settings.artifact_dir / u["artifact"]
-        assert stored.read_bytes() == (openfast_dir / f"{run}.outb").read_bytes(), "the file is kept as uploaded"
+        assert stored.read_bytes() == stand_in_run(c, req["design"]["controller"]).read_bytes(), "kept as uploaded"
 
     # an answered request: 409 with a message, nothing written twice (the study runs on meanwhile:
     # compare what belongs to this request)
@@ -174,6 +177,13 @@ def test_external_study_waits_for_uploads_resumes_and_finishes(client, settings,
     # the study resumed: its next point is a new request; answer it too
     second = pending_request(client, h, sid, not_in=(req["id"],))
     assert second["design"]["controller"] != req["design"]["controller"]
+    # the first design point's files offered for the second one: refused (one run, one design point)
+    reuse = [("files", (c2["expected_files"][1], stand_in_run(c1, req["design"]["controller"]).read_bytes()))
+             for c1, c2 in zip(req["cases"], second["cases"])]
+    r = client.post(second["results_url"], headers=h, files=reuse)
+    assert r.status_code == 422, r.text
+    assert f"{second['cases'][0]['expected_files'][1]}: the same file (sha256" in r.json()["detail"]
+    assert "already answers evaluation" in r.json()["detail"] and "at another design point" in r.json()["detail"]
     r = client.post(second["results_url"], headers=h, files=answer_files(second, openfast_dir))
     assert r.status_code == 200, r.text
     done = wait_for(client, h, sid, lambda b: b["status"] in TERMINAL)
@@ -188,7 +198,8 @@ def test_external_study_waits_for_uploads_resumes_and_finishes(client, settings,
     from dfsm_core.io import read_run
     from dfsm_core.metrics import damage_equivalent_load
 
-    run = read_run(openfast_dir / "U14_S14001.outb").trim(100.0)
+    c14 = next(c for c in req["cases"] if c["seed"] == 14001)
+    run = read_run(stand_in_run(c14, req["design"]["controller"])).trim(100.0)
     del_14 = damage_equivalent_load(run["twr_bs_my"], run.dt, m=4.0)
     row_14 = next(e for e in evs if e["load_case"]["seed"] == 14001)
     assert row_14["metrics"]["del"] == pytest.approx(del_14, rel=1e-9), "the DEL of the uploaded run"
@@ -236,20 +247,26 @@ def test_bad_uploads_are_4xx_naming_the_problem_and_store_nothing(client, settin
     h = team.headers
     req = pending_request(client, h, sid)
     c12, c14 = req["cases"]
-    n12, n14 = c12["expected_files"][0], c14["expected_files"][0]
-    run12 = (openfast_dir / "U12_S12001.outb").read_bytes()
-    run14 = (openfast_dir / "U14_S14001.outb").read_bytes()
+    n12, n14 = c12["expected_files"][1], c14["expected_files"][1]
+    ctrl = req["design"]["controller"]
+    run12 = stand_in_run(c12, ctrl).read_bytes()
+    run14 = stand_in_run(c14, ctrl).read_bytes()
+    rec14 = (openfast_dir / "U14_S14001.outb").read_bytes()
+    b14 = c14["expected_files"][0]
     no_twr = _out_without(tmp_path / "x.out", "TwrBsMyt", 14.0)
     rejected = f"upload for HF request {req['id']} rejected, nothing accepted:\n  "
     cases = [
         ("missing channel", [("files", (n12, run12)), ("files", (c14["expected_files"][1], no_twr))], 422,
          [rejected, f"{c14['expected_files'][1]} (case {c14['case_id']}): ", "TwrBsMyt"]),
-        ("truncated", [("files", (n12, run12)), ("files", (n14, run14[: len(run14) * 6 // 10]))], 422,
-         [rejected, f"{n14} (case {c14['case_id']}): ", "truncated OpenFAST binary file"]),
+        ("truncated", [("files", (n12, run12)), ("files", (b14, rec14[: len(rec14) * 6 // 10]))], 422,
+         [rejected, f"{b14} (case {c14['case_id']}): ", "truncated OpenFAST binary file"]),
         ("wrong case", [("files", (n12, run12)), ("files", (n14, run12))], 422,
-         [rejected, f"{n14} (case {c14['case_id']}): channel Wind1VelX has mean 11.9 m/s; the case's mean wind is "
+         [rejected, f"{n14} (case {c14['case_id']}): channel Wind1VelX has mean 12", "the case's mean wind is "
                     "14 m/s (a file of another case?)"]),
-        ("wrong name", [("files", (n12, run12)), ("files", ("U14_S14001.outb", run14))], 422,
+        ("not the bundle's inputs", [("files", (n12, run12)), ("files", (b14, rec14))], 422,
+         [rejected, f"{b14} (case {c14['case_id']}): channel Wind1VelX does not match the bundle's wind of this "
+                    "case (correlation", f"{b14} (case {c14['case_id']}): channel Wave1Elev does not match"]),
+        ("wrong name", [("files", (n12, run12)), ("files", ("U14_S14001.outb", rec14))], 422,
          [rejected, "U14_S14001.outb: not a file name this request expects", f"missing case(s) {c14['case_id']}"]),
         ("a case missing", [("files", (n12, run12))], 422, [rejected, f"missing case(s) {c14['case_id']}"]),
         ("twice", [("files", (n12, run12)), ("files", (n12, run12)), ("files", (n14, run14))], 422,
@@ -367,8 +384,8 @@ def test_cli_pull_and_push_answer_a_request(client, external_study, openfast_dir
     runs = tmp_path / "runs"
     runs.mkdir()
     for c in manifest["cases"]:
-        shutil.copyfile(openfast_dir / f"{c['run_name']}.outb", runs / c["expected_files"][0])
-    r = runner.invoke(app, ["hf", "push", str(req["id"]), str(runs / manifest["cases"][0]["expected_files"][0])],
+        shutil.copyfile(stand_in_run(c, manifest["design"]["controller"]), runs / c["expected_files"][1])
+    r = runner.invoke(app, ["hf", "push", str(req["id"]), str(runs / manifest["cases"][0]["expected_files"][1])],
                       catch_exceptions=False)
     assert r.exit_code == 2 and "missing case(s)" in r.output, "the server's message, exit code 2"
     r = runner.invoke(app, ["hf", "push", str(req["id"]), *[str(p) for p in sorted(runs.iterdir())]],
@@ -378,8 +395,12 @@ def test_cli_pull_and_push_answer_a_request(client, external_study, openfast_dir
     r = runner.invoke(app, ["hf", "push", str(req["id"]), "--runs-dir", str(openfast_dir)], catch_exceptions=False)
     assert r.exit_code == 2 and "is already answered" in r.output
     nxt = pending_request(client, team.headers, sid, not_in=(req["id"],))
-    # --runs-dir: the runs as the reference data names them (U14_S14001.outb), sent as <case_id>.outb
-    r = runner.invoke(app, ["hf", "push", str(nxt["id"]), "--runs-dir", str(openfast_dir)], catch_exceptions=False)
+    # --runs-dir: the runs named by their run names (U14_W14001.out), sent as <case_id>.out
+    by_run = tmp_path / "by_run"
+    by_run.mkdir()
+    for c in nxt["cases"]:
+        shutil.copyfile(stand_in_run(c, nxt["design"]["controller"]), by_run / f"{c['run_name']}.out")
+    r = runner.invoke(app, ["hf", "push", str(nxt["id"]), "--runs-dir", str(by_run)], catch_exceptions=False)
     assert r.exit_code == 0, r.output
     assert wait_for(client, team.headers, sid, lambda b: b["status"] in TERMINAL)["status"] == "done"
 

@@ -50,7 +50,7 @@ def _spec(deck, exe, **hf):
         "hf": {"backend": "openfast", "deck": str(deck), "executable": str(exe), "time_limit_s": 900,
                "initial_conditions": "iea15", **hf},
         "dfsm": {"build": {"fit": {"transient": 10, "min_duration": 30, "margin": 0.01}}},
-        "optimizer": {"trust_region": {"max_iter": 1, "lf_maxiter": 3, "lf_fd_scheme": "forward"}, "max_hf": 2},
+        "optimizer": {"trust_region": {"gradient": "zeroth", "max_iter": 1, "lf_maxiter": 3, "lf_fd_scheme": "forward"}},
     }
 
 
@@ -96,7 +96,10 @@ def _bad_deck(src_fst: Path, tmp: Path) -> Path:
         if d.is_dir():
             (dst_root / d.name).mkdir(parents=True, exist_ok=True)
             for f in d.iterdir():
-                os.symlink(f, dst_root / d.name / f.name)
+                if f.suffix == ".fst":  # a real file: the spec's deck path is resolved (links followed)
+                    (dst_root / d.name / f.name).write_bytes(f.read_bytes())
+                else:
+                    os.symlink(f, dst_root / d.name / f.name)
     ed = dst_root / src_fst.parent.name / "IEA-15-240-RWT-UMaineSemi_ElastoDyn.dat"
     text = ed.read_text()
     ed.unlink()

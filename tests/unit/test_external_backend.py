@@ -85,7 +85,7 @@ def test_bundle_holds_the_manifest_controller_and_inputs(real_request, discon_pa
             assert c["content_key"] == case_content_key(X_C, lc, "external", "openfast-5.0.0")
             assert c["load_case"] == lc.to_dict() and c["duration"] == 400.0
             assert c["expected_files"] == [f"{c['case_id']}.outb", f"{c['case_id']}.out"]
-            assert c["case_id"].startswith(f"U{lc.mean_wind:g}_S{lc.seed}_")
+            assert c["case_id"].startswith(f"U{lc.mean_wind:g}_W{lc.seed}_")  # never a reference run's name
             assert set(c["inputs"].values()) <= names
             t, w, _ = lc.generate()
             uni = np.loadtxt(io.StringIO(zf.read(c["inputs"]["wind"]).decode()), comments="!")
@@ -170,7 +170,14 @@ def test_real_openfast_outputs_are_accepted(tmp_path, real_request, openfast_dir
         dst = tmp_path / _upload_name(m, lc)
         shutil.copyfile(openfast_dir / src, dst)
         files[dst.name] = dst
-    results = accept_upload(m, files, require_all=True)
+    # the recorded runs are not runs of the bundle's inputs (other TurbSim fields, other waves)
+    with pytest.raises(UploadError) as exc:
+        accept_upload(m, files, require_all=True)
+    for lc in (LC12, LC14):
+        assert f"{_upload_name(m, lc)} (case {_case(m, lc)['case_id']}): channel Wind1VelX does not match" in str(exc.value)
+        assert f"{_upload_name(m, lc)} (case {_case(m, lc)['case_id']}): channel Wave1Elev does not match" in str(exc.value)
+    # without the provenance check they are read whole
+    results = accept_upload(m, files, require_all=True, provenance=False)
     assert set(results) == {c["content_key"] for c in m["cases"]}
     r14 = results[_case(m, LC14)["content_key"]]
     assert r14.backend == "external" and r14.version == "openfast-5.0.0" and r14.load_case == LC14
@@ -180,7 +187,7 @@ def test_real_openfast_outputs_are_accepted(tmp_path, real_request, openfast_dir
     assert r14.analysis_series().time[0] == pytest.approx(100.0)
     assert r14.meta["upload_name"] == _upload_name(m, LC14)
     # a partial upload is fine unless every case is required
-    one = accept_upload(path, {f"some/dir/{_upload_name(m, LC12)}": files[_upload_name(m, LC12)]})
+    one = accept_upload(path, {f"some/dir/{_upload_name(m, LC12)}": files[_upload_name(m, LC12)]}, provenance=False)
     assert list(one) == [_case(m, LC12)["content_key"]]
     with pytest.raises(UploadError, match="missing case"):
         accept_upload(path, {_upload_name(m, LC12): files[_upload_name(m, LC12)]}, require_all=True)
@@ -195,7 +202,7 @@ def test_bad_uploads_are_rejected_whole_with_every_reason(tmp_path, real_request
     truncated.parent.mkdir()
     truncated.write_bytes(data[: len(data) * 6 // 10])
     with pytest.raises(UploadError) as exc:
-        accept_upload(m, {good.name: good, truncated.name: truncated})
+        accept_upload(m, {good.name: good, truncated.name: truncated}, provenance=False)
     msg = str(exc.value)
     assert "nothing accepted" in msg and f"{truncated.name} (case" in msg and "truncated OpenFAST binary file" in msg
     assert good.name not in msg.split("rejected")[1]  # the good file is not blamed, but not accepted either
@@ -239,7 +246,7 @@ def test_missing_channel_nan_and_short_runs_name_the_file_and_the_channel(tmp_pa
     name = m["cases"][0]["expected_files"][1]
     (tmp_path / "a").mkdir()
     ok = _short_out(tmp_path / "a" / name, lc)
-    assert len(accept_upload(m, {name: ok})) == 1
+    assert len(accept_upload(m, {name: ok}, provenance=False)) == 1  # constant channels: no provenance
     no_twr = _short_out(tmp_path / name, lc, drop="TwrBsMyt")
     with pytest.raises(UploadError, match=rf"{name} \(case .*twr_bs_my.*TwrBsMyt"):
         accept_upload(m, {name: no_twr})
@@ -271,7 +278,7 @@ def test_registry_and_design_split(tmp_path, discon_path):
     req = ext.request_case(X_C, lc, tmp_path)
     assert req.path.is_file() and req.content_keys == [case_content_key(X_C, lc, "external", "openfast-5.0.0")]
     f = _short_out(tmp_path / f"{req.case_ids[0]}.out", lc)
-    res = ext.accept_upload(req, {f.name: f})
+    res = ext.accept_upload(req, {f.name: f}, provenance=False)  # a synthetic file
     assert res.content_key == req.content_keys[0] and res.summary()["n_t"] == res.series.n_t
     json.dumps(res.summary())
 
@@ -293,3 +300,32 @@ def test_reference_backend_is_a_labelled_stand_in(tmp_path, discon_path):
     assert not np.allclose(wider.series["ptfm_pitch"], ts["ptfm_pitch"])
     with pytest.raises(ValueError, match="unknown plant parameter"):
         backend.run_case({**X_C, "hull_colour": 1.0}, lc, tmp_path)
+
+
+def test_uploads_must_show_the_bundle_inputs_of_their_case(tmp_path, real_request):
+    """Provenance: a run made from the bundle's inputs passes; the same run under another case, or a
+    run of the same mean wind but other wind or waves, is refused naming the file and the channel."""
+    from dfsm_core.plants.external import PROVENANCE, check_inputs
+    from tests.fixtures.stand_in_runs import stand_in_run
+
+    _, m = real_request
+    c12, c14 = _case(m, LC12), _case(m, LC14)
+    run14 = stand_in_run(c14, m["design"]["controller"])
+    ok = tmp_path / _upload_name(m, LC14, ".out")
+    shutil.copyfile(run14, ok)
+    res = accept_upload(m, {ok.name: ok})
+    assert list(res) == [c14["content_key"]]
+    ts = read_run(run14)
+    assert check_inputs(ts, LC14, "x") == []
+    # the same sea, another wind seed: the wind is refused, the waves pass
+    other_seed = LoadCase(14.0, 14002, duration=400.0, transient=100.0, wave_seed=LC14.wave_seed)
+    probs = check_inputs(ts, other_seed, "f.out")
+    assert len(probs) == 1 and probs[0].startswith("f.out: channel Wind1VelX does not match")
+    assert f"needs >= {PROVENANCE['wind_corr']}" in probs[0]
+    # another sea: the waves are refused
+    other_sea = LoadCase(14.0, 14001, duration=400.0, transient=100.0, wave_seed=1)
+    probs = check_inputs(ts, other_sea, "f.out")
+    assert len(probs) == 1 and probs[0].startswith("f.out: channel Wave1Elev does not match")
+    # only RtVAvgxh: compared with the rotor-averaged wind, looser tolerance
+    ts_rot = ts.with_signals({"wind_rotor": ts["wind"]}).select([k for k in ts.data if k != "wind"] + ["wind_rotor"])
+    assert check_inputs(ts_rot, LC14, "x") == []
