@@ -6,6 +6,8 @@ Talks to a running service over HTTP (no database, no queue)::
     dfsm hf pull REQUEST_ID [-o DIR] [--no-extract]    download (and unpack) the bundle
     dfsm hf push REQUEST_ID FILE [FILE ...]            upload one OpenFAST output per case
     dfsm hf push REQUEST_ID --runs-dir DIR             ... taking DIR/<run_name>.outb per case
+    dfsm hf agent --work DIR [--deck T.fst] [--submit 'sbatch {script}'] [--once]
+                                                       answer requests unattended (service/hf_agent.py)
 
 The server is ``--url`` (or ``$DFSM_URL``, default ``http://127.0.0.1:8000``), the team API
 key ``--key`` (or ``$DFSM_API_KEY``). Exit code 2 with the server's message on any refusal.
@@ -178,3 +180,34 @@ def hf_push(request_id: int = typer.Argument(..., help="The HF request."),
     for u in body.get("uploads") or []:
         err.print(f"  {u['file']} -> case {u['case_id']} (evaluation {u['evaluation_id']})", highlight=False)
     print(body["status"])
+
+
+@hf_app.command("agent")
+def hf_agent(work: Path = typer.Option(Path("hf-agent"), "--work", help="The agent's folder (state, bundles, "
+                                       "case decks, outputs); keep it to resume after a restart."),
+             deck: Optional[Path] = typer.Option(None, "--deck", help="Template OpenFAST deck (.fst) to write the "
+                                                 "case decks from (else the bundles' own decks)."),
+             openfast: str = typer.Option("openfast", "--openfast", envvar="DFSM_OPENFAST",
+                                          help="OpenFAST executable the job scripts run ($DFSM_OPENFAST)."),
+             submit: str = typer.Option("sh {script}", "--submit", help="Command submitting one job script: "
+                                        "'sh {script}' (here), 'sbatch {script}', 'qsub {script}'; {script}, "
+                                        "{case}, {dir} are substituted."),
+             jobs: int = typer.Option(1, "--jobs", min=1, help="Cases running at once."),
+             poll: float = typer.Option(10.0, "--poll", min=0.05, help="Seconds between polls."),
+             job_timeout: float = typer.Option(86400.0, "--job-timeout", help="Longest wait for one case [s]."),
+             once: bool = typer.Option(False, "--once", help="Stop when no request is pending."),
+             url: str = _URL, key: str = _KEY) -> None:
+    """Answer the team's pending HF requests unattended: run each case, wait, upload the outputs."""
+    from .hf_agent import Agent, AgentError
+
+    if deck is not None and not deck.is_file():
+        _fail(f"--deck: {deck} not found")
+    with _client(url, key) as c:
+        agent = Agent(c, work, openfast=openfast, submit=submit, deck=deck, jobs=jobs, job_timeout_s=job_timeout,
+                      poll_s=poll, echo=lambda m: err.print(m, highlight=False))
+        try:
+            done = agent.run(once=once)
+        except AgentError as exc:
+            _fail(str(exc))
+    for rid, status in done.items():
+        print(f"{rid} {status}")

@@ -901,7 +901,8 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
             raise
         with session_scope(ctx.sessions) as s:
             if result.failed:
-                repo.put_evaluation_result(s, evaluation_id, _EV_FAILED, reason=result.reason, artifacts=artifacts)
+                reason = (result.reason or "failed").replace("\x00", "")  # PostgreSQL text holds no NUL
+                repo.put_evaluation_result(s, evaluation_id, _EV_FAILED, reason=reason, artifacts=artifacts)
             else:
                 repo.put_evaluation_result(s, evaluation_id, _EV_DONE, metrics=result.metrics, artifacts=artifacts)
         outcome = "failed" if result.failed else "done"

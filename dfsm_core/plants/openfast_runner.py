@@ -1074,8 +1074,14 @@ def _tail(path: Path, n: int) -> str:
         data = path.read_bytes()
     except OSError:
         return "(no log)"
-    lines = data.decode("latin-1").splitlines()
+    text = _CONTROL.sub("", data.decode("latin-1"))  # NUL, bell...: OpenFAST's console output has them
+    lines = [_SPACES.sub("   ", ln.rstrip()) for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln.strip()] or lines
     return "\n".join(lines[-n:]) if lines else "(empty log)"
+
+
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
+_SPACES = re.compile(r" {4,}")
 
 
 def _find_case_dir(fst: Path) -> Path | None:
