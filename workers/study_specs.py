@@ -13,7 +13,6 @@
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -97,9 +96,9 @@ def plan_from_spec(spec: Mapping[str, Any], model_path: str | Path | None = None
     build_spec = s
     if needs_fit:
         if model_path is None:
-            build_spec = dataclasses.replace(s, fidelity="high")  # the evaluator without a DFSM
+            build_spec = s.replace(fidelity="high")  # the evaluator without a DFSM
         else:
-            build_spec = dataclasses.replace(s, dfsm=DFSMSpec(model=Path(model_path), build=None))
+            build_spec = s.replace(dfsm=DFSMSpec(model=Path(model_path), build=None))
     try:
         problem, evaluator, x0 = build_study(build_spec)
     except (StudyError, ValueError) as exc:
