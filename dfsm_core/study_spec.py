@@ -879,7 +879,10 @@ class DFSMSpec(_Spec):
         files = _files(info)
         if self.model_id is not None:
             if files.lookup is not None:
-                self._set(model=files.lookup("model", self.model_id, "dfsm.model_id"))
+                try:
+                    self._set(model=Path(files.lookup("model", self.model_id, "dfsm.model_id")))
+                except ValueError as exc:
+                    raise _At("model_id", str(exc)) from None
             elif self.model is None:
                 raise _At("model_id", "a stored model is named by id only in a study submitted to the service; "
                                       "give dfsm.model: PATH here")

@@ -322,7 +322,7 @@ def run(
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from dfsm_core.studies import load_study
+    from dfsm_core.studies import FileAccess, load_study
 
     from .artifacts import ArtifactStore
     from .db import repository as repo
@@ -351,7 +351,8 @@ def run(
                 t = repo.get_team_by_name(s, team)
             except repo.NotFound:
                 t = repo.create_team(s, team)
-            study = svc.submit_study(s, t.id, spec.to_dict())
+            study = svc.submit_study(s, t.id, spec.to_dict(), artifacts=ArtifactStore(settings.artifact_dir),
+                                       settings=settings, files=FileAccess())  # the user's own files
             study_id, team_id = study.id, t.id
         executor = InProcessExecutor(sessions, ArtifactStore(settings.artifact_dir).ensure())
         svc.kick(executor, study_id)

@@ -23,6 +23,12 @@ DFSM_DB_POOL_SIZE         ``10``                               PostgreSQL connec
                                                                process keeps open
 DFSM_DB_MAX_OVERFLOW      ``30``                               extra connections it may open
                                                                under a burst (closed after)
+DFSM_SPEC_FILE_ROOTS      empty (no server path allowed)       folders (``os.pathsep``-separated)
+                                                               a study spec submitted over HTTP
+                                                               may name files under
+DFSM_SPEC_MAX_*           see :class:`Settings` / README       bounds on the work of one study
+                                                               spec (load cases, seeds, duration,
+                                                               dt, budgets, variables)
 ========================  ===================================  ==============================
 
 An API process runs its synchronous work on AnyIO's 40 threads, and its pool may open as many
@@ -41,12 +47,15 @@ every issued API key.
 from __future__ import annotations
 
 import logging
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal, Optional
 
 from pydantic import AliasChoices, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from dfsm_core.study_spec import SpecLimits
 
 __all__ = ["Settings", "get_settings", "normalize_database_url", "PLACEHOLDER_SECRET", "DEFAULT_DATABASE_URL"]
 
@@ -103,6 +112,25 @@ class Settings(BaseSettings):
         description="Secret mixed into the SHA-256 of every API key (HMAC); never stored in the database.",
     )
 
+    # study spec: files and limits (dfsm_core.study_spec.FileAccess / SpecLimits)
+    spec_file_roots: str = Field("", description="Folders (separated by os.pathsep, ':' on Linux) under which a "
+                                                 "study spec submitted over HTTP may name files (controller.template, "
+                                                 "dfsm.model, hf.deck); empty: none (files by id only).")
+    spec_max_load_cases: int = Field(100, ge=1, description="Load cases (mean winds x seeds) per case set of a study "
+                                                           "(load_cases, dfsm.build, ccd.update).")
+    spec_max_seeds: int = Field(20, ge=1, description="Seeds per mean wind.")
+    spec_max_duration: float = Field(3600.0, gt=0, description="Length of one load case [s].")
+    spec_min_dt: float = Field(1e-3, gt=0, description="Smallest input/controller step [s].")
+    spec_max_case_steps: int = Field(200_000, ge=1, description="Steps per load case (duration / dt).")
+    spec_max_hf: int = Field(500, ge=1, description="Budget of HF points (optimizer.max_hf, trust_region.max_hf).")
+    spec_max_evals: int = Field(5000, ge=1, description="Evaluation budgets (single.max_evals, subproblem.line_points, "
+                                                        "fit.max_nfev, fit.max_windows).")
+    spec_max_iter: int = Field(500, ge=1, description="Iteration budgets (trust_region.max_iter, lf_maxiter, "
+                                                      "single.maxiter, subproblem.rounds).")
+    spec_max_variables: int = Field(16, ge=1, description="Design variables of a study.")
+    spec_max_designs: int = Field(12, ge=1, description="Plant designs of a ccd study (and 4x as many weight vectors).")
+    spec_max_stages: int = Field(8, ge=1, description="Trust-region stages.")
+
     @field_validator("database_url")
     @classmethod
     def _normalize_url(cls, v: str) -> str:
@@ -139,6 +167,19 @@ class Settings(BaseSettings):
         if self.is_sqlite:
             return {}
         return {"pool_size": self.db_pool_size, "max_overflow": self.db_max_overflow}
+
+    def spec_roots(self) -> list[Path]:
+        """The allow-listed folders of :attr:`spec_file_roots`."""
+        return [Path(p).expanduser() for p in self.spec_file_roots.split(os.pathsep) if p.strip()]
+
+    def spec_limits(self) -> SpecLimits:
+        """The :class:`dfsm_core.study_spec.SpecLimits` of these settings."""
+        return SpecLimits(max_load_cases=self.spec_max_load_cases, max_seeds=self.spec_max_seeds,
+                          max_duration=self.spec_max_duration, min_dt=self.spec_min_dt,
+                          max_case_steps=self.spec_max_case_steps, max_hf=self.spec_max_hf,
+                          max_evals=self.spec_max_evals, max_iter=self.spec_max_iter,
+                          max_variables=self.spec_max_variables, max_designs=self.spec_max_designs,
+                          max_stages=self.spec_max_stages)
 
     def pepper(self) -> bytes:
         """The API key pepper as bytes (for :mod:`service.auth`)."""

@@ -22,12 +22,11 @@ exactly what was validated and the model stays reproducible.
 """
 from __future__ import annotations
 
-import dataclasses
-import math
-import re
 from typing import Any, Mapping, Optional, Sequence
 
 from sqlalchemy.orm import Session
+
+from dfsm_core.study_spec import parse_fit_options
 
 from .db import repository as repo
 from .db.models import DFSMModel, ModelStatus
@@ -38,22 +37,12 @@ __all__ = ["parse_fit_spec", "normalize_fit", "submit_model", "send_fit", "publi
 #: Every error about the fit spec starts with this path.
 FIT_FIELD_PREFIX = "fit"
 
-# Range checks the FitSpec dataclass does not make itself (it would fail later, in the job).
-_POSITIVE = ("dt", "smooth_hz", "bin_width", "horizon", "refine_dt", "schedule_tau")
-_NON_NEGATIVE = ("transient", "margin", "min_duration", "eq_weight")
-_AT_LEAST_ONE = ("max_windows", "max_nfev")
-
-
-def _fit_error(field: Optional[str], message: str) -> ValueError:
-    path = FIT_FIELD_PREFIX if not field else f"{FIT_FIELD_PREFIX}.{field}"
-    return ValueError(f"{path}: {message}")
-
-
 def parse_fit_spec(fields: Optional[Mapping[str, Any]]):
     """The :class:`dfsm_core.identify.FitSpec` of a JSON mapping of its fields.
 
-    Types are checked by pydantic against the dataclass's annotations, ranges and signal
-    names here; nothing data-dependent is checked (that is the fit's job).
+    The checks of :func:`dfsm_core.study_spec.parse_fit_options` (the same as a study spec's
+    ``dfsm.build.fit``): types by pydantic against the dataclass's annotations, ranges and
+    signal names; nothing data-dependent (that is the fit's job).
 
     Raises
     ------
@@ -61,61 +50,7 @@ def parse_fit_spec(fields: Optional[Mapping[str, Any]]):
         The message starts with the path of the field: ``fit.margn: unknown field ...``,
         ``fit.margin: Input should be a valid number ...``, ``fit.inputs: unknown signal 'foo' ...``.
     """
-    from pydantic import TypeAdapter, ValidationError
-
-    from dfsm_core.identify import FitSpec
-
-    if fields is None:
-        fields = {}
-    if not isinstance(fields, Mapping):
-        raise _fit_error(None, f"must be a mapping of FitSpec fields; got {type(fields).__name__}")
-    known = [f.name for f in dataclasses.fields(FitSpec)]
-    for name in fields:
-        if name not in known:
-            raise _fit_error(str(name), f"unknown field; FitSpec fields are {', '.join(known)}")
-    try:
-        spec = TypeAdapter(FitSpec).validate_python(dict(fields))
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err.get("loc", ()))
-        msg = str(err.get("msg", "invalid value"))
-        if loc:
-            raise _fit_error(loc, msg) from None
-        raise _located(msg.removeprefix("Value error, "), known) from None
-    except ValueError as exc:  # FitSpec.__post_init__ outside pydantic
-        raise _located(str(exc), known) from None
-    for name in _POSITIVE:
-        v = getattr(spec, name)
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise _fit_error(name, f"must be a positive number; got {v!r}")
-    for name in _NON_NEGATIVE:
-        v = getattr(spec, name)
-        if not (math.isfinite(v) and v >= 0):
-            raise _fit_error(name, f"must be a number >= 0; got {v!r}")
-    for name in _AT_LEAST_ONE:
-        v = getattr(spec, name)
-        if v < 1:
-            raise _fit_error(name, f"must be an integer >= 1; got {v!r}")
-    if spec.start_wind is not None and not math.isfinite(spec.start_wind):
-        raise _fit_error("start_wind", f"must be a finite number; got {spec.start_wind!r}")
-    try:
-        spec.structure()  # signal names, first-order states, lags, row regressors
-    except ValueError as exc:
-        raise _located(str(exc), known) from None
-    return spec
-
-
-_LOCATED = re.compile(r"^([a-z_]+)((?:\[[^\]]*\])*)(: | )(.*)$", re.S)
-
-
-def _located(msg: str, known: Sequence[str]) -> ValueError:
-    """``fit.<field>: ...`` from a library message that starts with the field's name
-    (``emphasis must be ...``, ``row_regressors['gen_speed']: unknown regressor ...``)."""
-    msg = msg.removeprefix("fit spec: ")
-    m = _LOCATED.match(msg)
-    if m and m.group(1) in known:
-        return _fit_error(m.group(1) + m.group(2), m.group(4))
-    return _fit_error(None, msg)
+    return parse_fit_options(fields, prefix=FIT_FIELD_PREFIX)
 
 
 def _json_form(v: Any) -> Any:

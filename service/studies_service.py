@@ -15,12 +15,16 @@ from its last saved optimizer state.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
 from sqlalchemy import update
 from sqlalchemy.orm import Session
+
+from dfsm_core.study_spec import FileAccess, SpecLimits
+from workers.study_specs import SUPPORTED_KINDS, normalize_spec
 
 from .db import repository as repo
 from .db.models import EvalState, Evaluation, Study, StudyStatus
@@ -36,12 +40,17 @@ class NoOptimum(repo.NotFound):
 
 
 def submit_study(session: Session, team_id: int, spec: Mapping[str, Any], *, name: Optional[str] = None,
-                 base_dir: Optional[Path] = None, artifacts: Any = None) -> Study:
+                 base_dir: Optional[Path] = None, artifacts: Any = None, settings: Any = None,
+                 files: Optional[FileAccess] = None) -> Study:
     """Validate ``spec`` and create the study (status ``queued``); the caller commits, then :func:`kick`.
 
-    ``dfsm: {model_id: N}`` uses the team's stored model ``N`` (``POST /v1/models``, or one a
-    study fitted): it must be ``done``; the study's spec then names its file in the artifact
-    folder (``artifacts``, the same folder the workers use) and the study row links it.
+    Files: ``dfsm: {model_id: N}`` uses the team's stored model ``N`` (``POST /v1/models``, or
+    one a study fitted): it must be ``done``, and the study row links it. Any other file field
+    (``controller.template``, ``dfsm.model``, ``hf.deck``) must be under one of the folders of
+    ``settings.spec_file_roots`` (none by default); ``files`` replaces that policy (the local
+    ``dfsm run`` passes :class:`~dfsm_core.study_spec.FileAccess` ``()``: what its user can read).
+    Limits: ``settings.spec_limits()`` (the defaults of :class:`~dfsm_core.study_spec.SpecLimits`
+    without settings).
 
     Raises
     ------
@@ -51,42 +60,42 @@ def submit_study(session: Session, team_id: int, spec: Mapping[str, Any], *, nam
     NotFound
         ``dfsm.model_id`` is not one of the team's models.
     """
-    from workers.study_specs import SUPPORTED_KINDS, normalize_spec
-
     if not isinstance(spec, Mapping):
         raise ValueError(f"spec: must be a mapping (a study specification); got {type(spec).__name__}")
-    spec, model_id = _resolve_model_id(session, team_id, spec, artifacts)
-    normalized = normalize_spec(spec, base_dir)
+    lookup = _team_files(session, team_id, artifacts)
+    if files is None:
+        files = FileAccess.restricted(settings.spec_roots() if settings is not None else (), lookup)
+    else:
+        files = dataclasses.replace(files, lookup=lookup)
+    limits = settings.spec_limits() if settings is not None else SpecLimits()
+    normalized = normalize_spec(spec, base_dir, files=files, limits=limits)
     if normalized["kind"] not in SUPPORTED_KINDS:  # pragma: no cover - every kind of the spec is supported
         raise ValueError(f"kind: {normalized['kind']!r} studies are not run by the service "
                          f"(supported: {', '.join(SUPPORTED_KINDS)})")
     study_name = (name or "").strip() or normalized.get("name") or "study"
+    model_id = (normalized.get("dfsm") or {}).get("model_id")
     return repo.create_study(session, team_id, study_name, normalized["kind"], normalized["fidelity"], normalized,
                              model_id=model_id)
 
 
-def _resolve_model_id(session: Session, team_id: int, spec: Mapping[str, Any],
-                      artifacts: Any) -> tuple[Mapping[str, Any], Optional[int]]:
-    """``spec`` with ``dfsm.model_id`` replaced by the stored model's file, and that id."""
-    d = spec.get("dfsm")
-    if not isinstance(d, Mapping) or "model_id" not in d:
-        return spec, None
-    mid = d["model_id"]
-    if isinstance(mid, bool) or not isinstance(mid, int):
-        raise ValueError(f"dfsm.model_id: must be an integer (the id of one of the team's models); got {mid!r}")
-    others = sorted(set(d) - {"model_id"})
-    if others:
-        raise ValueError(f"dfsm.model_id: give model_id alone, not with {', '.join(others)}")
-    try:
-        row = repo.get_model(session, mid, team_id=team_id)
-    except repo.NotFound as exc:
-        raise repo.NotFound(f"{exc.detail} (dfsm.model_id: {mid})") from None
-    if row.status != "done" or not row.artifact_path:
-        why = f": {row.error}" if row.error else ""
-        raise ValueError(f"dfsm.model_id: model {mid} is {row.status}{why}; a study can use it once it is done")
-    if artifacts is None:  # pragma: no cover - every caller passes the store
-        raise ValueError("dfsm.model_id: this server has no artifact folder")
-    return {**spec, "dfsm": {"model": str(artifacts.path(row.artifact_path))}}, mid
+def _team_files(session: Session, team_id: int, artifacts: Any):
+    """``lookup(kind, id, field)`` of the files the team owns by id (its done models)."""
+
+    def lookup(kind: str, item_id: int, field: str) -> Path:
+        if kind != "model":  # pragma: no cover - the spec names models only
+            raise ValueError(f"no {kind} can be named by id")
+        try:
+            row = repo.get_model(session, item_id, team_id=team_id)
+        except repo.NotFound as exc:
+            raise repo.NotFound(f"{exc.detail} ({field}: {item_id})") from None
+        if row.status != "done" or not row.artifact_path:
+            why = f": {row.error}" if row.error else ""
+            raise ValueError(f"model {item_id} is {row.status}{why}; a study can use it once it is done")
+        if artifacts is None:  # pragma: no cover - every caller passes the store
+            raise ValueError("this server has no artifact folder")
+        return Path(artifacts.path(row.artifact_path))
+
+    return lookup
 
 
 def cancel_study(session: Session, team_id: int, study_id: int) -> Study:

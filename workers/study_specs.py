@@ -28,16 +28,19 @@ SUPPORTED_KINDS = ("controller", "ccd")
 PLANNED_KINDS = ("controller",)
 
 
-def parse_spec(d: Any, base_dir: str | Path | None = None):
-    """:class:`dfsm_core.studies.StudySpec` of a document; raises ``StudySpecError`` (a ``ValueError``)."""
+def parse_spec(d: Any, base_dir: str | Path | None = None, **context: Any):
+    """:class:`dfsm_core.studies.StudySpec` of a document; raises ``StudySpecError`` (a ``ValueError``).
+
+    ``context``: ``files`` and ``limits`` of :meth:`~dfsm_core.study_spec.StudySpec.from_dict`
+    (a stored spec was checked at submit: it is re-read with neither)."""
     from dfsm_core.studies import StudySpec
 
-    return StudySpec.from_dict(d, base_dir=base_dir)
+    return StudySpec.from_dict(d, base_dir=base_dir, **context)
 
 
-def normalize_spec(d: Any, base_dir: str | Path | None = None) -> dict:
+def normalize_spec(d: Any, base_dir: str | Path | None = None, **context: Any) -> dict:
     """Validated, normalized JSON form of a spec (what a study row stores)."""
-    spec = parse_spec(d, base_dir)
+    spec = parse_spec(d, base_dir, **context)
     return spec.to_dict()
 
 

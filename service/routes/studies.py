@@ -24,7 +24,7 @@ from sqlalchemy.orm import Session
 from .. import studies_service as svc
 from ..db import repository as repo
 from ..db.models import Evaluation, Team
-from ..deps import ArtifactsDep, CurrentTeam, Pagination, SessionDep, _bearer, current_team
+from ..deps import ArtifactsDep, CurrentTeam, Pagination, SessionDep, SettingsDep, _bearer, current_team
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import (
     IterationPublic,
@@ -126,10 +126,13 @@ DispatcherDep = Annotated[Any, Depends(get_dispatcher)]
              responses={422: {"model": ErrorPublic, "description": "Invalid specification; the detail starts with "
                                                                    "the path of the field."}})
 def submit_study(body: StudyCreate, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep,
-                 artifacts: ArtifactsDep, response: Response) -> StudyPublic:
+                 artifacts: ArtifactsDep, settings: SettingsDep, response: Response) -> StudyPublic:
     """Submit a study; it is queued at once and runs in the background (poll it).
-    ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``)."""
-    study = svc.submit_study(session, team.id, body.spec, name=body.name, artifacts=artifacts)
+    ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``). Other
+    file fields must be under the server's allowed folders (``DFSM_SPEC_FILE_ROOTS``, none by
+    default); the work a spec asks for is bounded (``DFSM_SPEC_MAX_*``: 422 naming the field and
+    the limit)."""
+    study = svc.submit_study(session, team.id, body.spec, name=body.name, artifacts=artifacts, settings=settings)
     session.commit()
     svc.kick(dispatcher, study.id)  # only after the commit
     response.headers["Location"] = f"/v1/studies/{study.id}"

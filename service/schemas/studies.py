@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Any, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator
+
+from dfsm_core.study_spec import public_spec, study_json_schema
 
 from .common import ORMModel
 
@@ -57,10 +59,14 @@ _EXAMPLE_SPEC = {
 class StudyCreate(BaseModel):
     """A study to run: its specification (the same document as a ``dfsm run`` YAML file)."""
 
-    spec: dict[str, Any] = Field(..., description="Study specification (see dfsm_core.studies: name, kind, fidelity, "
-                                                  "variables, objectives, constraints, load_cases, hf, controller, "
-                                                  "dfsm, optimizer).",
-                                 json_schema_extra={"example": _EXAMPLE_SPEC})
+    model_config = ConfigDict(extra="forbid")
+
+    # validated by dfsm_core.study_spec.StudySpec in the route (its messages name the field); the
+    # schema documented is the model's
+    spec: Annotated[dict[str, Any], WithJsonSchema({**study_json_schema(inline=True), "example": _EXAMPLE_SPEC})] = \
+        Field(..., description="Study specification (dfsm_core.study_spec.StudySpec; README 'Study specification "
+                               "reference'): name, kind, fidelity, variables, objectives, constraints, load_cases, "
+                               "hf, controller, dfsm, optimizer, ccd.")
     name: Optional[str] = Field(None, max_length=200, description="Display name; default the spec's name.")
 
 
@@ -82,10 +88,15 @@ class StudyPublic(ORMModel):
     started_at: Optional[datetime] = None
     finished_at: Optional[datetime] = None
 
-    @field_validator("progress", "spec", mode="before")
+    @field_validator("progress", mode="before")
     @classmethod
     def _finite(cls, v: Any) -> Any:
         return finite_or_none(v or {})
+
+    @field_validator("spec", mode="before")
+    @classmethod
+    def _public(cls, v: Any) -> Any:
+        return finite_or_none(public_spec(v or {}))  # ids, not server paths
 
 
 class StudiesPublic(BaseModel):

@@ -57,7 +57,7 @@ def test_low_fidelity_study_on_a_stored_model(client, fitted):
     assert r.status_code == 201, r.text
     created = r.json()
     assert created["model_id"] == mid
-    assert created["spec"]["dfsm"]["model"].endswith(".dfsm.npz")
+    assert created["spec"]["dfsm"] == {"model_id": mid}, "the spec shown carries the id, not the server path"
     body = _poll_study(client, team.headers, created["id"])
     assert body["status"] == "done", body.get("error")
     assert body["model_id"] == mid
@@ -79,10 +79,24 @@ def test_stored_model_refusals_name_the_field_and_store_nothing(client, fitted, 
         (team.headers, {**_spec(mid), "dfsm": {"model_id": mid, "build": {}}}, 422,
          "dfsm.model_id: give model_id alone, not with build"),
     ]
+    # team A's model by its server path (absolute, or the name inside the artifact folder): refused as
+    # any path outside the allowed folders is (none by default), with the same answer as a missing file
+    from service.db import repository as repo
+    from service.db.session import session_scope
+
+    with session_scope(client.app.state.db.sessions) as s:
+        rel = repo.get_model(s, mid).artifact_path
+    absolute = str(client.app.state.artifacts.path(rel))
+    refused = "is not a file this study may use: name a file the team owns by id"
+    for path in (absolute, rel, absolute + ".missing", "/etc/shadow"):
+        cases.append((other.headers, {**_spec(mid), "dfsm": {"model": path}}, 422, f"dfsm.model: {path!r} {refused}"))
+    cases.append((other.headers, {**_spec(mid), "dfsm": {"model_id": mid, "model": absolute}}, 422,
+                  f"dfsm.model: {absolute!r} {refused}"))
     for headers, spec, code, detail in cases:
         r = client.post("/v1/studies", json={"spec": spec}, headers=headers)
         assert r.status_code == code, (spec["dfsm"], r.text)
         assert r.json()["detail"].startswith(detail), r.json()
+        assert client.app.state.artifacts.root.as_posix() not in r.json()["detail"].replace(absolute, ""), r.json()
     assert row_counts(client.app.state.db.engine, "studies", "evaluations") == before, "nothing stored"
 
 
