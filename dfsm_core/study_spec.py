@@ -74,7 +74,7 @@ KINDS: tuple[str, ...] = ("controller", "ccd")
 #: Study fidelities.
 STUDY_FIDELITIES: tuple[str, ...] = ("low", "high", "multi")
 #: The spec fields that name a file (all resolved by one :class:`FileAccess`).
-FILE_FIELDS: tuple[str, ...] = ("controller.template", "dfsm.model", "hf.deck")
+FILE_FIELDS: tuple[str, ...] = ("controller.template", "dfsm.model", "hf.deck", "hf.executable")
 
 
 class StudySpecError(DFSMError):
@@ -177,10 +177,9 @@ class FileAccess:
         return cls(False, tuple(Path(r).expanduser().resolve() for r in roots), lookup)
 
     def refusal(self, value: str) -> str:
-        where = ("a path under one of the folders this server allows (DFSM_SPEC_FILE_ROOTS)" if self.roots
-                 else "no server path: this server allows none (DFSM_SPEC_FILE_ROOTS is empty)")
-        return (f"{value!r} is not a file this study may use: name a file the team owns by id "
-                f"(e.g. dfsm.model_id) or {where}")
+        where = ("or a path under one of the folders this server allows (DFSM_SPEC_FILE_ROOTS)" if self.roots
+                 else "; this server allows no server paths (DFSM_SPEC_FILE_ROOTS is empty)")
+        return f"{value!r} is not a file this study may use: name a file the team owns by id (dfsm.model_id) {where}"
 
     def resolve(self, value: Any, base_dir: Optional[Path]) -> Path:
         """The file a field names (raises ``ValueError`` with the message of the field)."""
@@ -405,8 +404,8 @@ class VariableSpec(_Spec):
 
     _aliases: ClassVar[tuple[str, ...]] = ("initial",)
 
-    name: Text = Field(description="Controller variable (" + ", ".join(CONTROLLER_VARIABLE_NAMES) + ") or plant "
-                                   "variable (" + ", ".join(PLANT_VARIABLE_NAMES) + ").")
+    name: Text = Field(description="Controller variable (" + ", ".join(CONTROLLER_VARIABLE_NAMES) + ") or a "
+                                   "reference plant parameter (e.g. column_spacing; fidelity high only).")
     lower: Num = Field(description="Lower bound [the variable's units].")
     upper: Num = Field(description="Upper bound [the variable's units].")
     x0: Optional[Num] = Field(None, description="Initial value (alias: initial); default the middle of the bounds "
@@ -905,8 +904,9 @@ class HFSpec(_Spec):
         "reference", description="reference (built-in stand-in plant) | openfast | external (results uploaded).")
     plant: dict[str, float] = Field(default_factory=dict, description="Reference plant parameters, e.g. "
                                                                       "column_spacing [m] (reference only).")
+    executable: Optional[Text] = Field(None, description="OpenFAST executable (openfast only; over HTTP a file under "
+                                                         "the allowed folders); default the server's.")
     deck: Optional[Path] = Field(None, description="OpenFAST template deck (.fst); required with openfast.")
-    executable: Optional[Text] = Field(None, description="OpenFAST executable (openfast only).")
     time_limit_s: OptPosNum = _unit("s", "Wall time limit of one OpenFAST run (openfast only)", default=None)
     version: Optional[str] = Field(None, description="Label of the HF results, 1-24 letters, digits, '.', '_', '-' "
                                                      "(part of every content key).")
@@ -922,6 +922,14 @@ class HFSpec(_Spec):
             except ValueError as exc:
                 raise _At(k, str(exc)) from None
         return out
+
+    @field_validator("executable", mode="before")
+    @classmethod
+    def _executable(cls, v: Any, info: ValidationInfo) -> Any:
+        files = _files(info)
+        if v is None or files.unrestricted:
+            return v
+        return str(files.resolve(v, None))  # a program the server runs: only from the allowed folders
 
     @field_validator("version", mode="before")
     @classmethod
@@ -956,9 +964,14 @@ class HFSpec(_Spec):
         deck = files.resolve(v, _ctx(info).get("base_dir"))
         if deck.suffix.lower() != ".fst":
             raise ValueError(f"must be an OpenFAST input file (.fst); got {deck.name!r}")
-        from .plants.openfast_runner import deck_fingerprint
+        from .plants.openfast_runner import _scan_deck, deck_fingerprint
 
         try:
+            if not files.unrestricted:  # what the deck references must be allowed too
+                outside = [r for r in _scan_deck(deck).refs if not _inside(r, files.roots)]
+                if outside:
+                    raise ValueError(f"{str(v)!r} references {len(outside)} file(s) outside the folders this server "
+                                     "allows (DFSM_SPEC_FILE_ROOTS)")
             deck_fingerprint(deck)
         except DFSMError as exc:
             if files.unrestricted:
@@ -1005,10 +1018,16 @@ class ControllerSpec(_Spec):
             from .control.discon import read_discon
 
             try:
-                read_discon(p)
+                discon = read_discon(p)
+                if not len(discon):
+                    raise ValueError("no parameter")
+                perf = discon.perf_file_path if "PerfFileName" in discon else None
             except Exception:  # noqa: BLE001 - whatever the file holds, its content is not quoted
                 raise ValueError(f"{str(v)!r} is not a ROSCO parameter file (DISCON.IN) this service can "
                                  "read") from None
+            if perf is not None and not _inside(Path(perf), files.roots):
+                raise ValueError(f"{str(v)!r} names a rotor performance file (PerfFileName) outside the folders "
+                                 "this server allows (DFSM_SPEC_FILE_ROOTS)")
         return p
 
 
@@ -1179,8 +1198,8 @@ class OptimizerSpec(_Spec):
 class CCDSpec(_Spec):
     """Nested control co-design: plant designs, weights, normalization, DFSM update."""
 
-    plant_variable: Text = Field("column_spacing", description="Reference plant parameter swept: "
-                                                               + ", ".join(PLANT_VARIABLE_NAMES) + ".")
+    plant_variable: Text = Field("column_spacing", description="Reference plant parameter swept (a name of "
+                                                               "dfsm_core.optimize.evaluators.PLANT_VARIABLE_NAMES).")
     designs: tuple[float, ...] = _unit("m", "Values of the plant variable, distinct (column_spacing in m)",
                                        default=(45.0, 51.75, 58.0))
     nominal: OptPosNum = _unit("m", "Design of dfsm.model / dfsm.build; default the middle one", default=None)
@@ -1276,6 +1295,7 @@ class StudySpec(_Spec):
         "multi", description="low (DFSM only), high (HF simulator only) or multi (multi-fidelity trust region).")
     variables: tuple[VariableSpec, ...] = Field(
         default_factory=lambda: tuple(VariableSpec(**v) for v in _DEFAULT_VARIABLES),
+        json_schema_extra={"default": [dict(v) for v in _DEFAULT_VARIABLES]},
         description="Design variables (a list, or a mapping name -> {lower, upper, x0}); default the four "
                     "controller variables omega_pc, zeta_pc, Fl_Kp, ptfm_freq.")
     objectives: tuple[ObjectiveSpec, ...] = Field(
@@ -1283,6 +1303,7 @@ class StudySpec(_Spec):
                         "[del_t, gen_speed_std] (ccd).")
     constraints: tuple[ConstraintSpec, ...] = Field(
         default_factory=lambda: (ConstraintSpec(name="overspeed_ratio", upper=1.25),),
+        json_schema_extra={"default": [{"name": "overspeed_ratio", "upper": 1.25}]},
         description="Bounds on metrics; default overspeed_ratio <= 1.25 (null or []: none).")
     load_cases: LoadCaseSpec = Field(default_factory=LoadCaseSpec, description="Load cases.")
     hf: HFSpec = Field(default_factory=HFSpec, description="High-fidelity backend.")
@@ -1584,7 +1605,10 @@ def spec_reference_markdown() -> str:
                 target = objs[0] if objs else prop
             items = prop.get("items") if prop.get("type") == "array" else None
             unit = prop.get("unit") or (target.get("unit") if isinstance(target, dict) else None) or ""
-            desc = (prop.get("description") or target.get("description") or "").replace("|", "\\|")
+            desc = (prop.get("description") or target.get("description") or "")
+            if unit and desc.endswith(f" [{unit}]"):
+                desc = desc[: -len(unit) - 3] + "."
+            desc = desc.replace("|", "\\|")
             default = _default_text(prop["default"]) if "default" in prop else ("required" if name in (
                 node.get("required") or ()) else "")
             if target.get("type") == "object" and target.get("properties") and not target.get("additionalProperties",

@@ -279,6 +279,53 @@ def example_data(
         print(p)
 
 
+spec_app = typer.Typer(no_args_is_help=True, help="The study specification (the YAML of `dfsm run`, the spec of "
+                                                   "POST /v1/studies).")
+app.add_typer(spec_app, name="spec")
+
+
+@spec_app.command("schema")
+def spec_schema(inline: bool = typer.Option(False, "--inline", help="Without $defs/$ref (one self-contained "
+                                                                     "schema).")) -> None:
+    """Print the JSON Schema of a study specification."""
+    from dfsm_core.study_spec import study_json_schema
+
+    sys.stdout.write(json.dumps(study_json_schema(inline=inline), indent=2) + "\n")
+
+
+@spec_app.command("reference")
+def spec_reference(update: Optional[Path] = typer.Option(None, "--update", metavar="README.md",
+                                                         help="Rewrite the table between the spec-reference markers "
+                                                              "of this file instead of printing it.")) -> None:
+    """Print the field reference (Markdown table: field, type, unit, default, meaning), as in the README."""
+    import re
+
+    from dfsm_core.study_spec import spec_reference_markdown
+
+    table = spec_reference_markdown()
+    if update is None:
+        sys.stdout.write(table)
+        return
+    text = update.read_text(encoding="utf-8")
+    pattern = re.compile(r"(<!-- spec-reference:start -->\n).*?(<!-- spec-reference:end -->)", re.S)
+    if not pattern.search(text):
+        _fail(f"{update}: no <!-- spec-reference:start --> ... <!-- spec-reference:end --> markers")
+    update.write_text(pattern.sub(lambda m: m.group(1) + table + m.group(2), text), encoding="utf-8")
+
+
+@spec_app.command("check")
+def spec_check(study_file: Path = typer.Argument(..., metavar="STUDY.yaml", help="Study specification (YAML or JSON).")
+               ) -> None:
+    """Validate a study specification and print its normalized form (JSON); exit 2 naming the field if invalid."""
+    from dfsm_core.study_spec import StudySpecError, load_study
+
+    try:
+        spec = load_study(study_file)
+    except StudySpecError as exc:
+        _fail(str(exc))
+    sys.stdout.write(json.dumps(spec.to_dict(), indent=2) + "\n")
+
+
 def _register_service_commands() -> None:
     """Service commands (db, team, serve, worker, run) live in :mod:`service.cli_admin`."""
     try:

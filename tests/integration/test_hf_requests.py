@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import io
 import json
+import os
 import shutil
 import time
 import zipfile
@@ -407,8 +408,15 @@ def deck_fst(shared_data) -> Path:
     return p
 
 
+def _allow(client, settings, *folders) -> None:
+    """The operator allows spec files under ``folders`` (DFSM_SPEC_FILE_ROOTS)."""
+    roots = os.pathsep.join(str(f) for f in folders)
+    client.app.state.settings = settings.model_copy(update={"spec_file_roots": roots})
+
+
 def test_openfast_study_runs_the_executable_per_case_and_finishes(client, settings, make_team, fake_openfast,
                                                                    deck_fst):
+    _allow(client, settings, deck_fst.parent.parent, fake_openfast.parent)
     team = make_team("acme")
     h = team.headers
     spec = {**copy.deepcopy(EXTERNAL), "name": "openfast_hf",
@@ -439,7 +447,8 @@ def test_openfast_study_runs_the_executable_per_case_and_finishes(client, settin
     assert not any(staging.iterdir()), "run folders are removed"
 
 
-def test_openfast_spec_problems_are_422_naming_the_field(client, make_team, tmp_path, deck_fst):
+def test_openfast_spec_problems_are_422_naming_the_field(client, settings, make_team, tmp_path, deck_fst):
+    _allow(client, settings, deck_fst.parent.parent, tmp_path)
     h = make_team("acme").headers
     base = copy.deepcopy(EXTERNAL)
     for hf, detail in [
