@@ -177,9 +177,9 @@ class FileAccess:
         return cls(False, tuple(Path(r).expanduser().resolve() for r in roots), lookup)
 
     def refusal(self, value: str) -> str:
-        where = ("or a path under one of the folders this server allows (DFSM_SPEC_FILE_ROOTS)" if self.roots
+        where = (" or a path under one of the folders this server allows (DFSM_SPEC_FILE_ROOTS)" if self.roots
                  else "; this server allows no server paths (DFSM_SPEC_FILE_ROOTS is empty)")
-        return f"{value!r} is not a file this study may use: name a file the team owns by id (dfsm.model_id) {where}"
+        return f"{value!r} is not a file this study may use: name a file the team owns by id (dfsm.model_id){where}"
 
     def resolve(self, value: Any, base_dir: Optional[Path]) -> Path:
         """The file a field names (raises ``ValueError`` with the message of the field)."""
@@ -724,14 +724,6 @@ def parse_fit_options(options: Optional[Mapping[str, Any]], prefix: str = "fit")
     except ValueError as exc:
         raise _fit_located(prefix, str(exc), known) from None
     return spec
-
-
-def _json_form(v: Any) -> Any:
-    if isinstance(v, (list, tuple)):
-        return [_json_form(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): _json_form(x) for k, x in v.items()}
-    return v
 
 
 def _schema_of(cls: type, title: str) -> dict:
