@@ -4,7 +4,7 @@ PY ?= python3
 .PHONY: install demo test bench-fit
 
 install:
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,baselines]'
 	# the compiled ROSCO controller: the wheel without its (WISDEM/OpenMDAO/jupyter) dependencies
 	$(PY) -m pip install -q --no-deps 'rosco==2.10.6'
 

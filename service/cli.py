@@ -292,6 +292,10 @@ def _register_service_commands() -> None:
 
 _register_service_commands()
 
+from service import cli_compare as _cli_compare  # noqa: E402  (`dfsm compare`: DFSM vs the paper's baselines)
+
+_cli_compare.register(app)
+
 
 def main() -> None:  # console-script entry point
     app()
