@@ -104,9 +104,10 @@ def _plant_and_init(model, batch: list[TimeSeries], step: float):
         plant = model.plant()
         w_in = model.spec.inputs[0]
         env_wind = [free_rotor_wind(r) if w_in == "wind_rotor_free" else r[w_in] for r in batch]
-        n_tau = max(1, int(round(30.0 / step)))
+        # a per-bin LTI model is the model of a load case's mean wind (the paper tests each at
+        # the wind it was identified at): the bin nearest the run's mean wind, held throughout
         init = {"y_init": np.array([[r[n][0] for n in model.spec.outputs] for r in batch]),
-                "schedule": np.array([float(np.mean(w[:n_tau])) for w in env_wind])}
+                "schedule": np.array([float(np.mean(w)) for w in env_wind])}
     init["gen_torque"] = np.array([r["gen_torque"][0] for r in batch])
     init["pitch"] = np.array([r["pitch"][0] for r in batch])
     env = {"wind": np.array([r["wind"] for r in batch]), "wave": np.array([r["wave"] for r in batch]),
@@ -187,6 +188,7 @@ def _summary(rep: ValidationReport) -> dict:
         "cases": s["runs"], "failed": s["failed_cases"],
         "failed_runs": [{"source": r["source"], "reason": r["reason"]} for r in rep.runs if r["failed"]],
         "sim_ms_per_case": float(np.mean(ms)) if ms else None,
+        "engines": sorted({r["engine"] for r in rep.runs if r.get("engine")}),
     }
     for name, (_, unit) in COMPARED.items():
         if f"{name}_mse" in s:
@@ -257,6 +259,12 @@ def compare_models(train: Sequence[TimeSeries], valid: Sequence[TimeSeries],
         result["_models"][kind] = model
         if progress:
             progress(kind, "closed loop")
+        if valid:  # untimed warm-up (compiled loops load or compile on their first call)
+            first = make_controller[0] if isinstance(make_controller, (list, tuple)) else make_controller
+            try:
+                replay(model, [valid[0].trim(valid[0].time[0], valid[0].time[0] + 2.0)], first, t_start=0.0)
+            except (DFSMError, ValueError):
+                pass
         closed = replay(model, valid, make_controller, t_start=t_start)
         entry = {"fit_s": fit_s, **_summary(closed), "runs": closed.runs}
         if open_loop:

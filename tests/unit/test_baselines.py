@@ -140,8 +140,10 @@ def test_lstm_learns_the_known_linear_system_and_trains_deterministically(lstm_r
     again = fit_lstm(train, LSTM_SPEC, LSTM_OPT)
     for k in LSTMModel._ARRAYS:
         np.testing.assert_array_equal(getattr(m, k), getattr(again, k))
-    other = fit_lstm(train, LSTM_SPEC, LSTMOptions(**{**LSTM_OPT.__dict__, "seed": 4}))
-    assert not np.array_equal(other.W_ih, m.W_ih)
+    short = {**LSTM_OPT.__dict__, "epochs": 1}
+    a = fit_lstm(train, LSTM_SPEC, LSTMOptions(**short))
+    b = fit_lstm(train, LSTM_SPEC, LSTMOptions(**{**short, "seed": 4}))
+    assert not np.array_equal(a.W_ih, b.W_ih)  # the seed is what makes it repeatable
     assert m.report["loss"][-1] < 0.2 * m.report["loss"][0]
     # free-running on an unseen run (its own outputs fed back): the rotor and power follow
     seq = prepare_sequences(valid, m.spec, transient=0.0)
