@@ -88,7 +88,8 @@ def test_agent_runs_openfast_survives_a_kill_and_never_runs_a_case_twice(tmp_pat
             return p
 
         first = start("agent1.log")
-        started = _wait(lambda: next(iter(work.glob("request_*/cases/*/*.started")), None), 180, "the OpenFAST job")
+        started = _wait(lambda: next(iter(work.glob("request_*/cases/**/*.started")), None), 180, "the OpenFAST job",
+                        step=0.05)
         job_pid = int(started.read_text())
         first.send_signal(signal.SIGKILL)  # the agent dies; its job (own session) runs on
         first.wait(timeout=10)
