@@ -241,6 +241,7 @@ class Agent:
             p.unlink(missing_ok=True)
         self._write_script(case)
         argv = shlex.split(self.submit.format(script=str(case.script), case=case.case_id, dir=str(case.dir)))
+        case.submitted_file.write_text(json.dumps({"pid": None, "t": time.time(), "argv": argv}))  # before the job
         proc = subprocess.Popen(argv, cwd=case.dir, stdout=open(case.dir / f"{case.case_id}.submit.log", "wb"),
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
         self._children.append(proc)
@@ -255,10 +256,7 @@ class Agent:
             except ValueError:
                 rc = 1
             return "done" if rc == 0 and case.output() is not None else "failed"
-        if not case.submitted_file.is_file():
-            return "new"
-        sub = json.loads(case.submitted_file.read_text())
-        if case.started_file.is_file():
+        if case.started_file.is_file():  # the job runs (or ran): whatever the agent managed to record
             try:
                 pid = int(case.started_file.read_text().strip())
             except ValueError:
@@ -266,6 +264,14 @@ class Agent:
             if pid > 0 and _alive(pid):
                 return "running"
             return "lost"  # the job's shell died without writing .done (killed, node lost)
+        if not case.submitted_file.is_file():
+            return "new"
+        try:
+            sub = json.loads(case.submitted_file.read_text())
+        except ValueError:
+            sub = {}
+        if sub.get("pid") is None:  # killed between writing the record and starting the submit command
+            return "lost" if time.time() - float(sub.get("t", 0)) > 30 else "running"
         if _alive(int(sub["pid"])):
             return "running"  # the submit command (or a local job not yet started) is alive
         if time.time() - float(sub["t"]) > self.job_timeout_s:

@@ -103,7 +103,7 @@ def test_agent_runs_openfast_survives_a_kill_and_never_runs_a_case_twice(tmp_pat
         assert state["status"] == "pushed" and list(state["runs"].values()) == [1], state  # submitted once
         case_dir = started.parent
         assert int(case_dir.joinpath(started.name).read_text()) == job_pid, "the job was never started again"
-        assert "OpenFAST terminated normally" in next(case_dir.glob("*.log")).read_text(errors="replace")
+        assert "OpenFAST terminated normally" in started.with_suffix(".log").read_text(errors="replace")
         # the service took the output (its checks include the bundle's wind and waves) and the study finished
         def finished():
             b = httpx.get(f"{url}/v1/studies/{sid}", headers=h).json()

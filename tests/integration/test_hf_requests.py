@@ -299,7 +299,7 @@ def test_oversized_upload_is_413_and_stores_nothing(db_url, tmp_path, make_team,
     from service.config import Settings
 
     settings = Settings(database_url=db_url, artifact_dir=tmp_path / "artifacts", api_key_pepper=TEST_PEPPER,
-                        env="test", redis_url=None, max_upload_bytes=5_000_000)
+                        env="test", redis_url=None, max_upload_bytes=1_000_000)
     team = make_team("acme")
     with TestClient(create_app(settings)) as client:
         sid = client.post("/v1/studies", json={"spec": EXTERNAL}, headers=team.headers).json()["id"]
@@ -307,8 +307,8 @@ def test_oversized_upload_is_413_and_stores_nothing(db_url, tmp_path, make_team,
         before = snapshot(client, settings, req["id"])
         r = client.post(req["results_url"], headers=team.headers, files=answer_files(req, openfast_dir))
         assert (r.status_code, r.json()) == (413, {
-            "detail": "Upload too large: the files of one request may total at most 5 MB "
-                      "(DFSM_MAX_UPLOAD_BYTES=5000000)"})
+            "detail": "Upload too large: the files of one request may total at most 1 MB "
+                      "(DFSM_MAX_UPLOAD_BYTES=1000000)"})
         assert snapshot(client, settings, req["id"]) == before
 
 
