@@ -48,7 +48,7 @@ def _worker(env: dict, queues: str, name: str, log: Path) -> subprocess.Popen:
                           "--loglevel=INFO"], cwd=ROOT, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT)
     t0 = time.monotonic()
     while "ready." not in log.read_text():
-        if p.poll() is not None or time.monotonic() - t0 > 120:
+        if p.poll() is not None or time.monotonic() - t0 > 600:
             raise SystemExit(f"worker {name} did not start: {log.read_text()[-2000:]}")
         time.sleep(0.2)
     return p

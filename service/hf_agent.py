@@ -313,10 +313,10 @@ class Agent:
                 if st[c.case_id] in ("new", "lost"):
                     if st[c.case_id] == "lost":
                         self.echo(f"case {c.case_id}: its job died without finishing; running it again")
-                    self._submit(c)
-                    runs[c.case_id] += 1
+                    runs[c.case_id] += 1  # recorded before the job starts
                     state["runs"] = runs
                     self._save(rid, state)
+                    self._submit(c)
                     active += 1
             time.sleep(self.poll_s)
         return self._push(rid, cases, state)

@@ -523,8 +523,9 @@ def _publish_hf_requests(ctx: Context, s: Session, study_id: int, team_id: int, 
         req = repo.create_hf_request(s, study_id, ids)
         with tempfile.TemporaryDirectory(prefix="hf-request-") as tmp:
             try:
-                bundle = plan.write_hf_request(point, [rows[i].load_case for i in ids],
-                                               [rows[i].content_key for i in ids], tmp, request_id=str(req.id))
+                with team_fields(ctx, team_id):  # TurbSim cases ship the team's field
+                    bundle = plan.write_hf_request(point, [rows[i].load_case for i in ids],
+                                                   [rows[i].content_key for i in ids], tmp, request_id=str(req.id))
             except ValueError as exc:  # the point cannot be tuned, the deck cannot be rewritten: its rows fail
                 s.delete(req)
                 s.flush()

@@ -360,8 +360,14 @@ def make_request_bundle(design: Mapping[str, Any] | None, load_cases, template_d
             dest.mkdir()
             fst_dir = _mirror(deck, dest, link=False)
             for c, k, cid in zip(cases, keys, ids):
-                cd = _write_case_files(deck, dest, fst_dir, discon, c, cid, rosco_lib, wind_mode, wave_mode,
-                                       link=False, content_key=k, vertical_shear=vertical_shear)
+                ts_opts = {}
+                if getattr(c, "wind_field", "uniform") == "turbsim":  # the case's TurbSim field, copied in
+                    from ..turbsim import current_store
+
+                    ts_opts = {"turbsim_file": current_store().ensure(c), "vertical_shear": c.shear_exponent}
+                cd = _write_case_files(deck, dest, fst_dir, discon, c, cid, rosco_lib,
+                                       "turbsim" if ts_opts else wind_mode, wave_mode, link=False, content_key=k,
+                                       **{"vertical_shear": vertical_shear, **ts_opts})
                 if validate:
                     validate_case_deck(cd)
                 rel = cd.to_dict(relative_to=stage)
@@ -381,8 +387,14 @@ def make_request_bundle(design: Mapping[str, Any] | None, load_cases, template_d
             for c, cid in zip(cases, ids):
                 t, w, eta = c.generate()
                 desc = f"case {cid}: mean wind {c.mean_wind:g} m/s, seed {c.seed}"
-                wf = write_uniform_wind(stage / "inputs" / f"{cid}_Wind.uni", t, w, vertical_shear=vertical_shear,
-                                        description=desc)
+                if getattr(c, "wind_field", "uniform") == "turbsim":  # the field itself (InflowWind WindType 3)
+                    from ..turbsim import current_store
+
+                    wf = stage / "inputs" / f"{cid}.bts"
+                    shutil.copyfile(current_store().ensure(c), wf)
+                else:
+                    wf = write_uniform_wind(stage / "inputs" / f"{cid}_Wind.uni", t, w,
+                                            vertical_shear=vertical_shear, description=desc)
                 ef = write_wave_elevation(stage / "inputs" / f"{cid}_Waves.Elev", t, eta, description=desc)
                 case_entries.append({"deck": None, "inputs": {"wind": wf.relative_to(stage).as_posix(),
                                                               "wave": ef.relative_to(stage).as_posix()}})

@@ -101,6 +101,7 @@ def test_agent_runs_openfast_survives_a_kill_and_never_runs_a_case_twice(tmp_pat
         assert out.split() == [str(rid), "pushed"]
         state = json.loads((work / f"request_{rid}" / "agent.json").read_text())
         assert state["status"] == "pushed" and list(state["runs"].values()) == [1], state  # submitted once
+        assert "submitted" not in (tmp_path / "agent2.log").read_text(), "the restarted agent ran the case again"
         case_dir = started.parent
         assert int(case_dir.joinpath(started.name).read_text()) == job_pid, "the job was never started again"
         assert "OpenFAST terminated normally" in started.with_suffix(".log").read_text(errors="replace")

@@ -393,8 +393,11 @@ def test_cli_pull_and_push_answer_a_request(client, external_study, openfast_dir
                       catch_exceptions=False)
     assert r.exit_code == 0, r.output
     assert r.stdout.strip() == "uploaded"
-    r = runner.invoke(app, ["hf", "push", str(req["id"]), "--runs-dir", str(openfast_dir)], catch_exceptions=False)
+    r = runner.invoke(app, ["hf", "push", str(req["id"]), *[str(p) for p in sorted(runs.iterdir())]],
+                      catch_exceptions=False)
     assert r.exit_code == 2 and "is already answered" in r.output
+    r = runner.invoke(app, ["hf", "push", str(req["id"]), "--runs-dir", str(openfast_dir)], catch_exceptions=False)
+    assert r.exit_code == 2 and "no U12_W12001.outb or U12_W12001.out" in r.output, "no reference run answers it"
     nxt = pending_request(client, team.headers, sid, not_in=(req["id"],))
     # --runs-dir: the runs named by their run names (U14_W14001.out), sent as <case_id>.out
     by_run = tmp_path / "by_run"
