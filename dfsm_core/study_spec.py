@@ -999,6 +999,14 @@ class ControllerSpec(_Spec):
     low: Annotated[Literal["fast", "rosco"], _choice(("fast", "rosco"))] = Field(
         "fast", description="Controller at low fidelity: fast (vectorized FastRosco) or rosco (compiled library).")
 
+    @field_validator("dt")
+    @classmethod
+    def _dt_limit(cls, v: Optional[float], info: ValidationInfo) -> Optional[float]:
+        lim = _limits(info).min_dt
+        if v is not None and lim is not None and v < lim:
+            raise ValueError(f"{v:g} s is below the limit of {lim:g} s (server setting DFSM_SPEC_MIN_DT)")
+        return v
+
     @field_validator("template", mode="before")
     @classmethod
     def _template(cls, v: Any, info: ValidationInfo) -> Any:

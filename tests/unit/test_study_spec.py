@@ -60,6 +60,7 @@ def with_(path: str, value, base=BASE) -> dict:
                                   r"\(server setting DFSM_SPEC_MAX_DURATION\)"),
     ("load_cases.dt", 1e-9, r"^load_cases\.dt: 1e-09 s is below the limit of 0\.001 s \(server setting "
                             r"DFSM_SPEC_MIN_DT\)"),
+    ("controller", {"dt": 1e-6}, r"^controller\.dt: 1e-06 s is below the limit of 0\.001 s"),
     ("optimizer", {"method": "COBYQA", "single": {"max_evals": 2 ** 70}},
      r"^optimizer\.single\.max_evals: 1180591620717411303424 is above the limit of 5000 .*DFSM_SPEC_MAX_EVALS"),
     ("optimizer", {"trust_region": {"max_iter": 10 ** 9}}, r"^optimizer\.trust_region\.max_iter: 1000000000 is above"),
