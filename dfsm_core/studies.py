@@ -5,7 +5,8 @@ co-design sweep (``kind: ccd``) at one fidelity (``low``: DFSM only, ``high``: t
 high-fidelity simulator only, ``multi``: the multi-fidelity trust region). This module is
 the thin, pure layer (no web, database or queue) that the service and ``dfsm run`` call:
 
-- :func:`load_study` / :meth:`StudySpec.from_dict`: parse and validate; every error is a
+- :func:`load_study` / :meth:`StudySpec.from_dict` (the pydantic model of
+  :mod:`dfsm_core.study_spec`; README "Study specification reference"): parse and validate; every error is a
   :class:`StudySpecError` (a ``ValueError``) whose message starts with the path of the
   offending field, e.g. ``variables[1].lower: ...`` or ``objectives[0]: unknown metric``;
 - :func:`build_study`: ``spec -> (Problem, ControllerEvaluator, x0)``; builds (or loads)
