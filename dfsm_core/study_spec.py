@@ -831,10 +831,14 @@ class DFSMUpdateSpec(DFSMBuildSpec):
     prior_weight: NonNegNum = _unit("-", "Ridge pull towards the nominal model", default=1e-2)
 
 
+#: Largest row id (the database's 32-bit integer keys).
+_MAX_ID = 2**31 - 1
+
+
 class DFSMSpec(_Spec):
     """The low-fidelity model: a stored model (by id), a model file, or a build on HF runs."""
 
-    model_id: Optional[int] = Field(None, ge=1, description="A done model of the team (POST /v1/models, or one a "
+    model_id: Optional[int] = Field(None, ge=1, le=_MAX_ID, description="A done model of the team (POST /v1/models, or one a "
                                                             "study fitted); the service only.")
     model: Optional[Path] = Field(None, description="A .dfsm.npz file (the local dfsm run, or a path under the "
                                                     "server's allowed folders).")
@@ -848,8 +852,8 @@ class DFSMSpec(_Spec):
             return v
         if isinstance(v, bool) or not isinstance(v, int):
             raise ValueError(f"must be an integer (the id of one of the team's models); got {_short(v)}")
-        if v < 1:
-            raise ValueError(f"must be >= 1 (the id of one of the team's models); got {v}")
+        if not 1 <= v <= _MAX_ID:
+            raise ValueError(f"must be an id from 1 to {_MAX_ID} (the id of one of the team's models); got {v}")
         return v
 
     @field_validator("model", mode="before")
