@@ -1292,7 +1292,15 @@ class StudySpec(_Spec):
                                   "description": "A study: one controller optimization (kind controller) or one "
                                                  "nested control co-design sweep (kind ccd) at one fidelity."})
 
-    name: Text = Field("study", description="Study name (default: the file's name, or 'study').")
+    name: Text = Field("study", json_schema_extra={"maxLength": 200}, description="Study name, at most 200 characters (default: the "
+                                                            "file's name, or 'study').")
+
+    @field_validator("name")
+    @classmethod
+    def _name_length(cls, v: str) -> str:
+        if len(v) > 200:
+            raise ValueError(f"must be at most 200 characters; got {len(v)}")
+        return v
     kind: Annotated[Literal[KINDS], _choice(KINDS)] = Field(  # type: ignore[valid-type]
         "controller", description="controller (one objective) or ccd (weighted-sum sweep over plant designs).")
     fidelity: Annotated[Literal[STUDY_FIDELITIES], _choice(STUDY_FIDELITIES)] = Field(  # type: ignore[valid-type]

@@ -226,6 +226,11 @@ def test_fit_options_are_checked_like_post_v1_models():
     assert parse_fit_options({"margin": 0.01}).margin == 0.01
 
 
+def test_name_fits_the_database_column():
+    with pytest.raises(StudySpecError, match=r"^name: must be at most 200 characters; got 5000$"):
+        StudySpec.from_dict({**BASE, "name": "x" * 5000})
+
+
 def test_build_point_must_be_inside_the_bounds():
     with pytest.raises(StudySpecError, match=r"^dfsm\.build\.at\.omega_pc: 0\.5 is outside the bounds \[0\.1, 0\.3\] "
                                              r"\(variable 'omega_pc'\)$"):
