@@ -278,7 +278,7 @@ def run_single(problem: Problem, evaluator: Evaluator, fidelity: str,
         status = 0 if success else 1
         message = f"{method}: {res.message}"
     except _BudgetExhausted:
-        status, message = 2, f"budget of max_evals={options.max_evals} {fidelity}-fidelity evaluations reached"
+        status, message = 2, f"not converged: {fidelity}-fidelity budget of max_evals={options.max_evals} reached"
     nit = len(store.history)
     return _finish_single(store, problem, options, status, message, success, nit)
 

@@ -1439,11 +1439,10 @@ def solve_subproblem_batched(subproblem: Subproblem | Request | Mapping,
     lo = np.asarray(sub.lower, dtype=float)
     hi = np.asarray(sub.upper, dtype=float)
     lfc = np.asarray(sub.lf_center, dtype=float)
-    e0, e1 = sub.arrays()
     mu = float(sub.penalty)
 
     def corr(u):
-        return e0 + e1 @ (u - c)
+        return sub.correction(u)
 
     def merit(v):
         return float(v[0] + mu * np.sum(np.maximum(v[1:], 0.0)))

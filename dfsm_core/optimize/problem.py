@@ -795,7 +795,7 @@ class OptimizeResult:
     status : int
         Driver-specific code (see the driver's documentation).
     message : str
-        Why it stopped.
+        Why it stopped (a budget stop says "not converged: ... budget ...").
     n_lf, n_hf : int
         Distinct low- and high-fidelity evaluations.
     nit : int
@@ -804,6 +804,11 @@ class OptimizeResult:
         Per-iteration record.
     fidelity : str
         ``"low"``, ``"high"`` or ``"multi"``.
+    converged : bool
+        The optimizer stopped on its convergence test (not on a budget, an iteration
+        limit, a failure or the caller); feasibility is separate (``success`` is both).
+    at_bounds : list of str
+        Names of the variables of ``x`` at a bound (within ``1e-6`` of the range).
     """
 
     x: dict[str, float]
@@ -822,6 +827,8 @@ class OptimizeResult:
     nit: int
     history: list[IterationRecord] = field(default_factory=list)
     fidelity: str = "multi"
+    converged: bool = False
+    at_bounds: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         """JSON-ready form (non-finite floats become ``None``)."""
@@ -832,13 +839,21 @@ class OptimizeResult:
                 "feasible": self.feasible, "max_violation": _encode_float(self.max_violation),
                 "success": self.success, "status": self.status, "message": self.message,
                 "n_lf": self.n_lf, "n_hf": self.n_hf, "nit": self.nit,
-                "history": [h.to_dict() for h in self.history], "fidelity": self.fidelity}
+                "history": [h.to_dict() for h in self.history], "fidelity": self.fidelity,
+                "converged": bool(self.converged), "at_bounds": list(self.at_bounds)}
+
+
+#: A variable is at a bound when its unit-box value is within this of 0 or 1.
+AT_BOUND_TOL = 1e-6
 
 
 def make_result(problem: Problem, u: np.ndarray, metrics: Mapping[str, float], *, feas_tol: float,
                 success: bool, status: int, message: str, n_lf: int, n_hf: int, nit: int,
-                history: list[IterationRecord], fidelity: str) -> OptimizeResult:
-    """Assemble an :class:`OptimizeResult` for the point ``u`` (unit box) with ``metrics``."""
+                history: list[IterationRecord], fidelity: str, converged: bool | None = None) -> OptimizeResult:
+    """Assemble an :class:`OptimizeResult` for the point ``u`` (unit box) with ``metrics``.
+
+    ``converged`` defaults to ``success`` (the driver's convergence flag, before
+    feasibility); ``at_bounds`` lists the variables within ``AT_BOUND_TOL`` of a bound."""
     vals = problem.scaled(metrics)
     g = vals[1:]
     viol = float(np.max(g, initial=0.0)) if np.all(np.isfinite(g)) else float("inf")
@@ -853,7 +868,9 @@ def make_result(problem: Problem, u: np.ndarray, metrics: Mapping[str, float], *
         metrics={k: float(v) for k, v in metrics.items()}, feasible=bool(feasible),
         max_violation=max(viol, 0.0), success=bool(success and feasible), status=int(status),
         message=msg, n_lf=int(n_lf), n_hf=int(n_hf), nit=int(nit), history=list(history),
-        fidelity=fidelity)
+        fidelity=fidelity, converged=bool(success if converged is None else converged),
+        at_bounds=[v.name for v, ui in zip(problem.variables, np.asarray(u, dtype=float))
+                   if ui <= AT_BOUND_TOL or ui >= 1.0 - AT_BOUND_TOL])
 
 
 def merit_value(values: np.ndarray, penalty: float) -> float:

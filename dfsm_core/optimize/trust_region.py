@@ -1,45 +1,97 @@
 """Multi-fidelity trust region as a pure, resumable state machine (``ask()`` / ``tell()``).
 
-The high-fidelity (HF) objective and constraints are approximated inside a trust region
-around the centre ``c`` by the low-fidelity (LF) model plus an additive correction,
+The high-fidelity (HF) objective and every HF constraint are approximated inside a trust
+region around the centre ``c`` by the low-fidelity (LF) model plus its own additive
+correction (Alexandrov et al. 2001; March & Willcox 2012; the paper's Ref. Jasa 2022),
 
-    s(u) = lf(u) + e(u),   e(u) = e0 + E1 (u - c),
+    s_j(u) = lf_j(u) + e_j(u),   e_j(u) = e0_j + E1_j (u - c),   j = f, g_1 .. g_m,
 
-applied to the scaled objective and to every scaled constraint (see
-:mod:`dfsm_core.optimize.problem` for the scaling). ``e0 = hf(c) - lf(c)`` makes the
-surrogate match HF at the centre (zeroth order); ``E1`` estimates the gradient of the
-difference ``hf - lf`` (first order) by a least-squares linear fit, through the centre, of
-the stored *distinct* points that have both fidelities and lie within ``fit_factor *
-radius`` of the centre (infinity norm). When these points do not span every direction
-(a singular value of their displacements is below ``h / 2``, ``h = min(fd_step,
-radius)``), the machine asks for probe points ``c + h e_i`` (``- h`` at the upper bound or when the
-``+`` point failed) along the missing coordinate directions, in both fidelities, so that
-the gradient error shrinks with the radius.
-``gradient="fd"`` uses central differences ``c +- h e_i`` at every centre instead (2n
-probes per centre); ``"zeroth"`` skips ``E1``. Constraints are corrected the same way.
+on the scaled quantities (see :mod:`dfsm_core.optimize.problem`). ``e0 = hf(c) - lf(c)``
+matches the value and ``E1`` the slope of ``hf - lf`` *at the current centre*: the model
+is first-order consistent at every centre, which is what makes the trust region converge
+to a stationary point of the HF problem whatever the LF model (Alexandrov's theorem).
 
-The subproblem, solved by the caller in process (:func:`solve_subproblem`), minimizes the
-surrogate ℓ1 merit ``s_f(u) + penalty * sum(max(s_g(u), 0))`` over the unit box intersected
-with the trust region ``|u - c|_inf <= radius`` (elastic form, always feasible, SLSQP). The
-candidate is evaluated in HF and the ratio
+How the slope is obtained (``gradient``)
+---------------------------------------
+``"fd"`` (default): forward differences at every new centre. The ``n`` points
+``c + h e_i`` (``- h`` at the upper bound, or when the ``+`` point failed), ``h = fd_step``,
+are evaluated in LF and HF, the HF ones as **one batch** (``n`` hifi workers take one HF
+time); ``E1[:, i] = (Δhf_i - Δlf_i) / h``. The step does not follow the radius: it is
+chosen for the noise of the metric (rainflow-counted DEL is not smooth below ~1 % of a
+variable's range; 2 % is the default, ``1e-6`` suits analytic problems). The slope error
+is ``h/2 |e''|`` at every centre, independent of where the run came from.
 
-    rho = (merit_hf(c) - merit_hf(u)) / (merit_hf(c) - merit_s(u))
+``"regression"``: an interpolation set in the sense of Conn, Scheinberg & Vicente
+(*Introduction to Derivative-Free Optimization*, ch. 6 and 10), kept poised *relative to
+the current sampling radius* ``r = max(fd_step, radius)`` around the *current* centre:
+points with both fidelities within ``fit_factor * r`` enter a least-squares linear fit of
+``hf - lf``; when their displacements divided by ``r`` have a singular value below 0.5,
+model-improvement points ``c +- r e_i`` are added along the missing directions. Old
+points are reused, at the price of a slope error ``O(r |e''|)``.
 
-of actual to predicted merit reduction decides: accept (the centre moves) when ``rho >=
-eta_accept`` *and* the HF merit decreased; otherwise reject and shrink the radius to
-``shrink * radius``. After an accepted step the radius follows the step length (Powell's
-rule, :meth:`TrustRegion._update_radius`): it grows by ``grow`` when ``rho >= eta_grow``
-and the step reached the trust-region boundary, and shrinks towards the step length after
-interior steps, so that the correction fit stays local. The merit includes the
-constraint violation, so an objective gain bought with violation is rejected.
+Why ``"fd"`` is the default (measured; ``tests/unit/test_optimize_mf_known_answers.py``
+and ``python -m benchmarks.multifidelity``): on the analytic known-answer pairs the
+regression set reuses the previous centre and its probes after short steps but, being
+accurate only to the scale of the radius, it needs the criticality step's radius
+reductions, each with new model-improvement points, before it can certify a stationary
+point; FD certifies it at the first centre where it holds (the slope does not depend on
+the radius, so the criticality step costs no HF evaluation). On the DEL problem the
+regression slope over points one radius apart is the stale-secant failure of issue #9
+(the corrected gradient can have the wrong sign), and near the optimum its
+model-improvement points come as one batch per radius reduction anyway. The figures are
+in the README's benchmark table and in ``benchmarks/multifidelity.py``.
+
+Subproblem, ratio test, radius
+------------------------------
+The subproblem, solved by the caller in process (:func:`solve_subproblem`, or the batched
+solver of :mod:`dfsm_core.optimize.evaluators`), minimizes the surrogate ℓ1 merit
+``s_f(u) + penalty * sum(max(s_g(u), 0))`` over the unit box intersected with
+``|u - c|_inf <= radius``. The candidate is evaluated in HF and
+
+    rho = (merit_hf(c) - merit_hf(u)) / (merit_s(c) - merit_s(u))
+
+(``merit_s(c) = merit_hf(c)`` by consistency) decides: accept (the centre moves) when
+``rho >= eta_accept`` *and* the HF merit decreased, otherwise shrink the radius to
+``shrink * radius``. After an accepted step the radius follows the step (Powell's rule,
+:meth:`TrustRegion._update_radius`). The radius never goes below its floor ``radius_tol``.
+A ratio always pairs an HF result with the prediction of the model that proposed the step.
+
+Stopping (``converged`` only on a criticality test)
+---------------------------------------------------
+At every centre whose model is complete, the criticality measure
+
+    chi = merit_lin(c; 0) - min_{d: 0 <= c + d <= 1, |d|_inf <= 1} merit_lin(c; d)
+
+is computed from the model's slopes at the centre (``merit_lin`` is the ℓ1 merit of the
+linearized objective and constraints; without constraints ``chi`` is the ℓ1 norm of the
+projected gradient). If ``chi <= gtol`` at a feasible centre the radius is reduced to its floor (the criticality
+step; with ``"fd"`` this changes nothing in the model, with ``"regression"`` it re-poises
+the set) and, at the floor, the run has **converged** (status 1). It has also converged when
+a step at the minimum radius brings no HF merit decrease (status 2: no HF-improving step
+possible at the minimum radius) or the model predicts no decrease there (status 3). A
+budget (``max_hf``, ``max_iter``) or the caller stops the run *without* convergence.
 
 The result is the best *feasible* HF point ever evaluated (the least infeasible one when
-none is feasible), not the last one.
+none is feasible), not the last one; :class:`~dfsm_core.optimize.problem.OptimizeResult`
+carries ``converged``, ``message`` and ``at_bounds``.
 
-Every quantity of the state is a plain JSON value (floats are stored as Python floats,
-which ``json`` round-trips exactly), there is no random number generator, and the next
-request is a deterministic function of the state: a run restored from any intermediate
-``state_dict()`` follows exactly the trajectory of an uninterrupted run.
+A changing LF model
+-------------------
+The LF may change between iterations (e.g. a DFSM refitted after each HF batch). Call
+:meth:`TrustRegion.set_lf_version` with a new JSON value (a model id, a counter) before the
+next :meth:`~TrustRegion.ask`: every stored LF value is dropped (HF values are kept), a
+pending LF request or subproblem is withdrawn (its reply will be ignored), and the next
+requests re-evaluate the new LF at the centre and at its probe points, so the correction is
+recomputed at the centre for the new model. A step already waiting for its HF value keeps
+the prediction of the model that proposed it, so no ratio mixes two models. The state field
+``lf_version`` holds the current version and ``lf_changes`` counts the changes.
+
+Resumability
+------------
+Every quantity of the state is a plain JSON value (floats round-trip exactly), there is no
+random number generator, and the next request is a deterministic function of the state: a
+run restored from any intermediate ``state_dict()`` follows exactly the trajectory of an
+uninterrupted run.
 
 Requests
 --------
@@ -53,9 +105,11 @@ Requests
 
 Status codes
 ------------
-1 radius below ``radius_tol``; 2 step below ``xtol``; 3 improvement below ``ftol``
-(all three converged); 4 ``max_iter`` reached; 5 ``max_hf`` budget reached; 6 stopped by the
-caller; -1 an evaluation failed at the initial point.
+Converged: 1 criticality measure ``chi <= gtol`` at the minimum radius; 2 no HF-improving
+step at the minimum radius; 3 the model predicts no merit reduction at the minimum radius.
+Not converged: 4 ``max_iter`` reached; 5 ``max_hf`` budget reached; 6 stopped by the caller;
+7 the LF model failed at every candidate down to the minimum radius; -1 an evaluation failed
+at the initial point.
 """
 from __future__ import annotations
 
@@ -66,7 +120,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import linprog, minimize
 
 from .._validation import DFSMError
 from .problem import (
@@ -87,20 +141,26 @@ __all__ = [
     "Request",
     "TrustRegion",
     "solve_subproblem",
+    "criticality",
     "STATUS_CONVERGED",
 ]
 
 logger = logging.getLogger(__name__)
 
-STATE_VERSION = 1
+STATE_VERSION = 2
 #: Status codes that count as convergence.
 STATUS_CONVERGED = (1, 2, 3)
 #: Two points closer than this (infinity norm, unit box) are the same point.
 DUP_TOL = 1e-10
-#: Displacement sets are well poised when every singular value is >= POISE * min(fd_step, radius).
+#: A regression set is poised when every singular value of its displacements / r is >= POISE.
 POISE = 0.5
 #: Value added to the LF centre values where an LF evaluation fails inside the subproblem.
 LF_FAIL_PENALTY = 1.0e6
+#: A rejected step restarts the SR1 curvature of every correction (stale curvature is the
+#: first suspect when the corrected model mispredicts).
+RESET_CURVATURE_ON_REJECT = False
+#: The radius is "at its floor" within this relative tolerance.
+_FLOOR_RTOL = 1e-12
 
 
 class StateError(DFSMError):
@@ -112,25 +172,30 @@ class StateError(DFSMError):
 class TrustRegionOptions:
     """Options of :class:`TrustRegion`; lengths are in the unit box, merits scaled.
 
-    The defaults tolerate noisy metrics (rainflow DEL is not smooth in the variables):
-    probes and LF finite differences are a percent of the range, and the radius stops at
-    1 % of the range. Analytic problems converge tighter with smaller values.
+    The defaults suit noisy metrics (rainflow DEL is not smooth in the variables): the
+    finite-difference step is 2 % of each range and the radius floor 1 %. Analytic
+    problems converge tighter with ``fd_step=1e-6`` and a smaller ``radius_tol``.
 
     Parameters
     ----------
     initial_radius, max_radius : float
         Initial and largest trust radius (infinity norm).
     radius_tol : float
-        Stop (converged) when the radius falls below it.
+        Floor of the radius: the criticality test and the "no HF-improving step" test
+        apply there (see the module docstring).
+    gtol : float
+        Criticality tolerance: converged when the criticality measure of the corrected
+        model at the centre (projected-gradient norm for bound constraints) is at most
+        ``gtol`` at the minimum radius.
     xtol : float
-        Stop (converged) when the subproblem step is below it.
+        A subproblem step shorter than this is no step (the radius shrinks; at the floor
+        the run has converged, status 3).
     ftol : float
-        Stop (converged) when the predicted or accepted actual merit reduction is below
-        ``ftol * (1 + |merit|)``.
+        A predicted merit reduction below ``ftol * (1 + |merit|)`` is no reduction (same).
     max_iter : int
         Largest number of iterations (subproblem solves).
     max_hf : int, optional
-        Budget of distinct HF evaluations.
+        Budget of distinct HF evaluations; reaching it is ``converged: false``.
     eta_accept, eta_grow : float
         Accept when ``rho >= eta_accept`` (and the merit decreased); grow when ``rho >=
         eta_grow`` and the step reached the boundary.
@@ -140,13 +205,17 @@ class TrustRegionOptions:
         ℓ1 penalty weight of the scaled constraint violation in the merit.
     feas_tol : float
         A point is feasible when every scaled constraint is ``<= feas_tol``.
-    gradient : {"regression", "fd", "zeroth"}
-        How the correction gradient ``E1`` is estimated (see the module docstring).
+    gradient : {"fd", "regression"}
+        How the correction slope ``E1`` is obtained (see the module docstring).
+    hessian : {"sr1", "none"}
+        Curvature of the correction: ``"sr1"`` updates ``B`` of every function from the
+        slopes at consecutive centres (symmetric rank one); ``"none"`` keeps it zero (the
+        LF model's curvature only).
     fd_step : float
-        Largest step of the probe points used for the correction gradient (the probe
-        step is ``min(fd_step, radius)``).
+        Forward-difference step of the HF slope (``"fd"``), smallest sampling radius
+        (``"regression"``).
     fit_factor : float
-        Points within ``fit_factor * radius`` of the centre enter the gradient fit.
+        ``"regression"``: points within ``fit_factor * r`` of the centre enter the fit.
     lf_fd_step : float
         Finite-difference step of the LF gradient inside the subproblem.
     lf_fd_scheme : {"central", "forward"}
@@ -160,6 +229,7 @@ class TrustRegionOptions:
     initial_radius: float = 0.2
     max_radius: float = 1.0
     radius_tol: float = 1e-2
+    gtol: float = 1e-4
     xtol: float = 1e-3
     ftol: float = 1e-6
     max_iter: int = 50
@@ -170,9 +240,10 @@ class TrustRegionOptions:
     grow: float = 2.0
     penalty: float = 10.0
     feas_tol: float = 1e-6
-    gradient: str = "regression"
+    gradient: str = "fd"
+    hessian: str = "sr1"
     fd_step: float = 0.02
-    fit_factor: float = 1.5
+    fit_factor: float = 1.0
     lf_fd_step: float = 5e-3
     lf_fd_scheme: str = "central"
     lf_maxiter: int = 100
@@ -187,7 +258,7 @@ class TrustRegionOptions:
                 raise ProblemError(f"options.{name} must be <= {upper:g}; got {v!r}")
             object.__setattr__(self, name, float(v))
 
-        for name in ("initial_radius", "max_radius", "radius_tol", "xtol", "ftol", "penalty",
+        for name in ("initial_radius", "max_radius", "radius_tol", "gtol", "xtol", "ftol", "penalty",
                      "fit_factor", "lf_ftol"):
             pos(name)
         pos("fd_step", 0.5)
@@ -195,6 +266,9 @@ class TrustRegionOptions:
         if self.initial_radius > self.max_radius:
             raise ProblemError(f"options.initial_radius ({self.initial_radius:g}) exceeds "
                                f"options.max_radius ({self.max_radius:g})")
+        if self.radius_tol > self.initial_radius:
+            raise ProblemError(f"options.radius_tol ({self.radius_tol:g}) exceeds "
+                               f"options.initial_radius ({self.initial_radius:g})")
         if not 0 < self.shrink < 1:
             raise ProblemError(f"options.shrink must be in (0, 1); got {self.shrink!r}")
         if not self.grow >= 1:
@@ -208,10 +282,17 @@ class TrustRegionOptions:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ProblemError(f"options.{name} must be a positive integer; got {v!r}")
-        if self.max_hf is not None and (not isinstance(self.max_hf, int) or self.max_hf < 1):
+        if self.max_hf is not None and (not isinstance(self.max_hf, int) or isinstance(self.max_hf, bool)
+                                        or self.max_hf < 1):
             raise ProblemError(f"options.max_hf must be a positive integer or None; got {self.max_hf!r}")
-        if self.gradient not in ("regression", "fd", "zeroth"):
-            raise ProblemError(f"options.gradient must be 'regression', 'fd' or 'zeroth'; got {self.gradient!r}")
+        if self.gradient == "zeroth":
+            raise ProblemError("options.gradient 'zeroth' was removed: a zeroth-order correction is not "
+                               "first-order consistent and cannot converge to the HF optimum; use 'fd' "
+                               "(default) or 'regression'")
+        if self.gradient not in ("fd", "regression"):
+            raise ProblemError(f"options.gradient must be 'fd' or 'regression'; got {self.gradient!r}")
+        if self.hessian not in ("sr1", "none"):
+            raise ProblemError(f"options.hessian must be 'sr1' or 'none'; got {self.hessian!r}")
         if self.lf_fd_scheme not in ("central", "forward"):
             raise ProblemError(f"options.lf_fd_scheme must be 'central' or 'forward'; got {self.lf_fd_scheme!r}")
 
@@ -227,6 +308,36 @@ class TrustRegionOptions:
         if unknown:
             raise ProblemError(f"options: unknown field {unknown[0]!r}; expected some of {sorted(known)}")
         return cls(**dict(d))
+
+
+def criticality(center: np.ndarray, values: np.ndarray, slopes: np.ndarray, penalty: float) -> float:
+    """Criticality measure of the ℓ1 merit of a linear model at ``center`` (unit box).
+
+    ``chi = merit_lin(0) - min merit_lin(d)`` over ``0 <= center + d <= 1``, ``|d|_inf <= 1``,
+    with ``merit_lin(d) = (f + G_f d) + penalty * sum(max(g_j + G_j d, 0))``; ``values`` are
+    ``[f, g_1..g_m]`` and ``slopes`` their gradients, shape ``(1 + m, n)``. Zero exactly at a
+    stationary point of the merit (a KKT point when ``penalty`` exceeds the multipliers);
+    without constraints it is the ℓ1 norm of the projected gradient. Solved as a small LP
+    (HiGHS, deterministic).
+    """
+    c = np.asarray(center, dtype=float)
+    v = np.asarray(values, dtype=float)
+    G = np.asarray(slopes, dtype=float).reshape(v.size, c.size)
+    n, m = c.size, v.size - 1
+    lo = np.maximum(-1.0, -c)
+    hi = np.minimum(1.0, 1.0 - c)
+    base = penalty * float(np.sum(np.maximum(v[1:], 0.0)))
+    if m == 0:
+        g = G[0]
+        return float(np.sum(np.maximum(-g * hi, -g * lo)))
+    cost = np.concatenate([G[0], np.full(m, penalty)])
+    a_ub = np.hstack([G[1:], -np.eye(m)])  # G_j d - t_j <= -g_j
+    b_ub = -v[1:]
+    bounds = [(float(a), float(b)) for a, b in zip(lo, hi)] + [(0.0, None)] * m
+    res = linprog(cost, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+    if res.status != 0:  # pragma: no cover - the LP is always feasible and bounded
+        return math.inf
+    return max(0.0, base - float(res.fun))
 
 
 # ----------------------------------------------------------------------------- messages
@@ -249,7 +360,10 @@ class Subproblem:
     correction_value : tuple of float, shape (1 + m,)
         ``e0 = hf(c) - lf(c)``.
     correction_gradient : tuple of tuple of float, shape (1 + m, n)
-        ``E1``, gradient estimate of ``hf - lf``.
+        ``E1``, slope of ``hf - lf`` at the centre.
+    correction_hessian : tuple, shape (1 + m, n, n), optional
+        ``B``, quasi-Newton (SR1) curvature of ``hf - lf`` (empty: none); the correction
+        is ``e0 + E1 d + d^T B d / 2``, ``d = u - c``.
 
     penalty : float
         ℓ1 penalty weight of the merit.
@@ -273,6 +387,7 @@ class Subproblem:
     maxiter: int
     ftol: float
     problem: dict
+    correction_hessian: tuple = ()
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """``(e0, E1)`` as arrays of shapes ``(1 + m,)`` and ``(1 + m, n)``."""
@@ -280,10 +395,29 @@ class Subproblem:
         return (np.asarray(self.correction_value, dtype=float),
                 np.asarray(self.correction_gradient, dtype=float).reshape(k, n))
 
+    def hessian(self) -> np.ndarray:
+        """``B`` as an array of shape ``(1 + m, n, n)`` (zeros when there is none)."""
+        k, n = len(self.correction_value), len(self.center)
+        if not self.correction_hessian:
+            return np.zeros((k, n, n))
+        return np.asarray(self.correction_hessian, dtype=float).reshape(k, n, n)
+
     def correction(self, u: np.ndarray) -> np.ndarray:
-        """``e(u) = e0 + E1 (u - c)``, shape ``(1 + m,)``."""
+        """``e(u) = e0 + E1 d + d^T B d / 2``, ``d = u - c``, shape ``(1 + m,)``."""
         e0, e1 = self.arrays()
-        return e0 + e1 @ (np.asarray(u, dtype=float) - np.asarray(self.center))
+        d = np.asarray(u, dtype=float) - np.asarray(self.center)
+        out = e0 + e1 @ d
+        if self.correction_hessian:
+            out = out + 0.5 * np.einsum("i,kij,j->k", d, self.hessian(), d)
+        return out
+
+    def correction_jacobian(self, u: np.ndarray) -> np.ndarray:
+        """Gradient of :meth:`correction`, ``E1 + B d``, shape ``(1 + m, n)``."""
+        _, e1 = self.arrays()
+        if not self.correction_hessian:
+            return e1
+        d = np.asarray(u, dtype=float) - np.asarray(self.center)
+        return e1 + self.hessian() @ d
 
     def corrected(self, u: np.ndarray, lf_values: np.ndarray) -> np.ndarray:
         """Surrogate values ``lf(u) + e(u)``, shape ``(1 + m,)``."""
@@ -299,6 +433,7 @@ class Subproblem:
         for k in ("center", "lower", "upper", "lf_center", "correction_value"):
             d[k] = [float(v) for v in d[k]]
         d["correction_gradient"] = [[float(v) for v in row] for row in self.correction_gradient]
+        d["correction_hessian"] = [[[float(v) for v in row] for row in mat] for mat in self.correction_hessian]
         d["problem"] = copy.deepcopy(self.problem)
         return d
 
@@ -309,6 +444,8 @@ class Subproblem:
         for k in ("center", "lower", "upper", "lf_center", "correction_value"):
             d[k] = tuple(float(v) for v in d[k])
         d["correction_gradient"] = tuple(tuple(float(v) for v in row) for row in d["correction_gradient"])
+        d["correction_hessian"] = tuple(tuple(tuple(float(v) for v in row) for row in mat)
+                                        for mat in d.get("correction_hessian") or ())
         return cls(**d)
 
 
@@ -423,6 +560,9 @@ class TrustRegion:
         there (no random start).
     options : TrustRegionOptions, optional
         Algorithm options.
+    lf_version : JSON value, optional
+        Version of the LF model the first LF values come from (see
+        :meth:`set_lf_version`).
 
     Examples
     --------
@@ -437,7 +577,7 @@ class TrustRegion:
     """
 
     def __init__(self, problem: Problem, x0: Mapping[str, float] | Sequence[float] | None = None,
-                 options: TrustRegionOptions | None = None) -> None:
+                 options: TrustRegionOptions | None = None, *, lf_version: Any = 0) -> None:
         if not isinstance(problem, Problem):
             raise ProblemError(f"problem must be a Problem; got {type(problem).__name__}")
         problem.objective  # exactly one objective
@@ -462,6 +602,10 @@ class TrustRegion:
             "history": [],
             "status": None,
             "message": "",
+            "lf_version": copy.deepcopy(lf_version),
+            "lf_changes": 0,
+            "criticality": None,
+            "curvature": None,
         }
         self._load()
 
@@ -478,7 +622,10 @@ class TrustRegion:
         ``iteration``, ``archive`` (list of points: ``u``, ``lf``/``hf`` metrics or ``None``,
         ``lf_reason``/``hf_reason`` when failed, ``role``), ``candidate`` (step awaiting its
         HF value), ``pending`` (the outstanding request), ``next_id``, ``n_lf``, ``n_hf``,
-        ``history`` (list of :meth:`IterationRecord.to_dict`), ``status``, ``message``.
+        ``history`` (list of :meth:`IterationRecord.to_dict`), ``status``, ``message``,
+        ``lf_version`` / ``lf_changes`` (see :meth:`set_lf_version`), ``criticality`` (the
+        last criticality measure and where it was computed), ``curvature`` (the SR1
+        matrices ``B`` and the slope they were last updated with).
         """
         return copy.deepcopy(self._s)
 
@@ -488,9 +635,12 @@ class TrustRegion:
         if not isinstance(state, Mapping):
             raise StateError(f"state must be a mapping; got {type(state).__name__}")
         if state.get("version") != STATE_VERSION:
-            raise StateError(f"state version {state.get('version')!r} is not supported; expected {STATE_VERSION}")
+            raise StateError(f"state version {state.get('version')!r} is not supported; expected {STATE_VERSION} "
+                             f"(version 1 was the staged trust region without first-order consistency: "
+                             f"start the study again)")
         required = ("problem", "options", "x0", "center", "radius", "iteration", "archive", "candidate",
-                    "pending", "next_id", "n_lf", "n_hf", "history", "status", "message")
+                    "pending", "next_id", "n_lf", "n_hf", "history", "status", "message", "lf_version",
+                    "lf_changes", "criticality", "curvature")
         missing = [k for k in required if k not in state]
         if missing:
             raise StateError(f"state lacks field {missing[0]!r}")
@@ -516,6 +666,11 @@ class TrustRegion:
     def message(self) -> str:
         """Final message (empty while running)."""
         return self._s["message"]
+
+    @property
+    def converged(self) -> bool:
+        """True when the run stopped on a convergence test (status 1, 2 or 3)."""
+        return self._s["status"] in STATUS_CONVERGED
 
     @property
     def radius(self) -> float:
@@ -551,6 +706,48 @@ class TrustRegion:
     def history(self) -> list[IterationRecord]:
         """Per-iteration records."""
         return [IterationRecord.from_dict(h) for h in self._s["history"]]
+
+    @property
+    def lf_version(self) -> Any:
+        """Version of the LF model the stored LF values come from."""
+        return copy.deepcopy(self._s["lf_version"])
+
+    # ------------------------------------------------------------------ LF model changes
+    def set_lf_version(self, version: Any) -> bool:
+        """Declare that the LF model changed (e.g. the DFSM was refitted on new HF runs).
+
+        Every stored LF value is dropped (HF values are kept); a pending ``"lf"`` or
+        ``"lf_subproblem"`` request is withdrawn (a late reply to it is ignored, as a
+        repeated one is); the next :meth:`ask` re-evaluates the new LF at the centre and at
+        its probe points, so the correction ``e0, E1`` is recomputed at the centre for the
+        new model. A candidate waiting for its HF value keeps the prediction of the model
+        that proposed it, so a ratio never mixes two models. Call it between a
+        :meth:`tell` and the next :meth:`ask`, with the evaluator already on the new model.
+
+        Parameters
+        ----------
+        version : JSON value
+            Anything that identifies the model (a counter, a model id); stored in the state.
+
+        Returns
+        -------
+        bool
+            False when ``version`` equals the current one (nothing changes).
+        """
+        s = self._s
+        if version == s["lf_version"]:
+            return False
+        s["lf_version"] = copy.deepcopy(version)
+        s["lf_changes"] += 1
+        s["criticality"] = None
+        for e in s["archive"]:
+            e["lf"] = None
+            e["lf_reason"] = None
+        pend = s["pending"]
+        if pend is not None and pend["request"]["kind"] in ("lf", "lf_subproblem"):
+            s["pending"] = None
+        logger.info("trust region: LF model changed to version %r; LF values dropped", version)
+        return True
 
     # ------------------------------------------------------------------ archive helpers
     @staticmethod
@@ -594,16 +791,39 @@ class TrustRegion:
         self._s["archive"].append(self._new_entry(u, role))
         return len(self._s["archive"]) - 1
 
-    def _probe_step(self) -> float:
-        """Probe distance ``min(fd_step, radius)``: the model stays accurate at the scale of the region."""
-        return min(self.options.fd_step, float(self._s["radius"]))
+    def _at_floor(self, radius: float | None = None) -> bool:
+        r = float(self._s["radius"]) if radius is None else radius
+        return r <= self.options.radius_tol * (1.0 + _FLOOR_RTOL)
 
-    def _fit_radius(self) -> float:
-        o = self.options
-        h = self._probe_step()
-        if o.gradient == "fd":
-            return h * (1.0 + 1e-9)
-        return o.fit_factor * max(self._s["radius"], h)
+    # ------------------------------------------------------------------ correction model
+    def _sampling_radius(self) -> float:
+        """``"regression"``: ``r = max(fd_step, radius)``, the scale the set is poised at."""
+        return max(self.options.fd_step, float(self._s["radius"]))
+
+    def _fd_points(self, create: bool) -> list[int | None]:
+        """Archive indices of the forward-difference points of the centre (``None``: unusable)."""
+        uc = self.center_unit
+        h = self.options.fd_step
+        out: list[int | None] = []
+        for i in range(uc.size):
+            chosen = None
+            for sg in ((1.0, -1.0) if uc[i] + h <= 1.0 else (-1.0, 1.0)):
+                p = uc.copy()
+                p[i] += sg * h
+                if not 0.0 <= p[i] <= 1.0:
+                    continue
+                j = self._find(p)
+                if j is not None and self._failed(j):
+                    continue
+                if j is None:
+                    if not create:
+                        chosen = -1
+                        break
+                    j = self._add(p, "probe")
+                chosen = j
+                break
+            out.append(None if chosen is None or chosen < 0 else chosen)
+        return out
 
     def _near(self, radius: float) -> list[int]:
         """Archive indices (not the centre) within ``radius`` of the centre."""
@@ -615,40 +835,28 @@ class TrustRegion:
                 out.append(i)
         return out
 
-    # ------------------------------------------------------------------ correction model
-    def _null_space(self, rows: list[np.ndarray]) -> np.ndarray:
-        n = self.problem.n_vars
-        if not rows:
-            return np.eye(n)
-        _, sv, vt = np.linalg.svd(np.array(rows), full_matrices=True)
-        k = int(np.sum(sv >= POISE * self._probe_step()))
-        return vt[k:]
+    def _regression_points(self) -> list[int]:
+        r = self._sampling_radius()
+        return [i for i in self._near(self.options.fit_factor * r) if not self._failed(i)]
 
     def _select_probes(self) -> list[int]:
-        """Archive indices of points to evaluate so that the fit spans every direction."""
-        if self.options.gradient == "zeroth":
-            return []
-        c = self._s["center"]
-        uc = self._u(c)
-        h = self._probe_step()
-        usable = [i for i in self._near(self._fit_radius()) if not self._failed(i)]
-        pending = [i for i in usable if not self._complete(i)]
-        if self.options.gradient == "fd":  # central differences: c +- h e_i inside the box
-            out = list(pending)
-            for i in range(uc.size):
-                for sg in (1.0, -1.0):
-                    p = uc.copy()
-                    p[i] += sg * h
-                    if 0.0 <= p[i] <= 1.0:
-                        j = self._find(p)
-                        if j is None:
-                            out.append(self._add(p, "probe"))
-            return out
-        rows = [self._u(i) - uc for i in usable]
+        """Archive indices whose evaluations the model at the centre needs."""
+        if self.options.gradient == "fd":
+            return [j for j in self._fd_points(create=True) if j is not None]
+        uc = self.center_unit
+        r = self._sampling_radius()
+        usable = self._regression_points()
+        rows = [(self._u(i) - uc) / r for i in usable]
         tried: set[int] = set()
         new: list[np.ndarray] = []
+        n = uc.size
         while True:
-            null = self._null_space(rows)
+            if rows:
+                _, sv, vt = np.linalg.svd(np.array(rows), full_matrices=True)
+                k = int(np.sum(sv >= POISE))
+                null = vt[k:]
+            else:
+                null = np.eye(n)
             if null.shape[0] == 0:
                 break
             proj = np.linalg.norm(null, axis=0)
@@ -658,11 +866,10 @@ class TrustRegion:
                 if i in tried or proj[i] < 1e-9:
                     continue
                 tried.add(i)
-                signs = (1.0, -1.0) if uc[i] + h <= 1.0 else (-1.0, 1.0)
-                for sg in signs:
+                for sg in ((1.0, -1.0) if uc[i] + r <= 1.0 else (-1.0, 1.0)):
                     p = uc.copy()
-                    p[i] += sg * h
-                    if not 0.0 <= p[i] <= 1.0:
+                    p[i] = float(np.clip(uc[i] + sg * r, 0.0, 1.0))
+                    if abs(p[i] - uc[i]) < POISE * r:
                         continue
                     j = self._find(p)
                     if j is not None and self._failed(j):
@@ -673,34 +880,57 @@ class TrustRegion:
                     break
             if chosen is None:
                 break
-            rows.append(chosen - uc)
+            rows.append((chosen - uc) / r)
             new.append(chosen)
-        out = list(pending)
+        out = list(usable)
         for p in new:
             j = self._add(p, "probe")
             if j not in out:
                 out.append(j)
         return out
 
-    def _correction(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(e0, E1)``: value and gradient of the HF - LF correction at the centre."""
+    def _model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(e0, E1, G)``: value and slope of the HF - LF correction at the centre, and the
+        HF slope ``G`` (the corrected model's slope at the centre), shapes ``(1+m,)``,
+        ``(1+m, n)``, ``(1+m, n)``."""
         c = self._s["center"]
         uc = self._u(c)
-        dc = self._values(c, "hf") - self._values(c, "lf")
-        grad = np.zeros((dc.size, uc.size))
-        if self.options.gradient != "zeroth":
-            pts = [i for i in self._near(self._fit_radius()) if self._complete(i)]
-            if pts:
-                disp = np.array([self._u(i) - uc for i in pts])
-                rhs = np.array([self._values(i, "hf") - self._values(i, "lf") - dc for i in pts])
-                grad = np.linalg.lstsq(disp, rhs, rcond=None)[0].T
-        return dc, grad
+        hc = self._values(c, "hf")
+        lc = self._values(c, "lf")
+        k, n = hc.size, uc.size
+        e1 = np.zeros((k, n))
+        g = np.zeros((k, n))
+        if self.options.gradient == "fd":
+            for i, j in enumerate(self._fd_points(create=False)):
+                if j is None or not self._complete(j):
+                    continue  # a direction without usable probes keeps the LF slope
+                step = float(self._u(j)[i] - uc[i])
+                dh = self._values(j, "hf") - hc
+                dl = self._values(j, "lf") - lc
+                g[:, i] = dh / step
+                e1[:, i] = (dh - dl) / step
+            return hc - lc, e1, g
+        pts = [i for i in self._regression_points() if self._complete(i)]
+        if pts:
+            disp = np.array([self._u(i) - uc for i in pts])
+            dh = np.array([self._values(i, "hf") - hc for i in pts])
+            dl = np.array([self._values(i, "lf") - lc for i in pts])
+            g = np.linalg.lstsq(disp, dh, rcond=None)[0].T
+            e1 = g - np.linalg.lstsq(disp, dl, rcond=None)[0].T
+        return hc - lc, e1, g
+
+    def _correction(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(e0, E1)``: value and slope of the HF - LF correction at the centre."""
+        e0, e1, _ = self._model()
+        return e0, e1
 
     def correction_points(self) -> list[list[float]]:
-        """Unit-box points (besides the centre) the current correction fit uses."""
-        if self.options.gradient == "zeroth":
-            return []
-        return [list(self._s["archive"][i]["u"]) for i in self._near(self._fit_radius()) if self._complete(i)]
+        """Unit-box points (besides the centre) the current correction uses."""
+        if self.options.gradient == "fd":
+            idx = [j for j in self._fd_points(create=False) if j is not None and self._complete(j)]
+        else:
+            idx = [i for i in self._regression_points() if self._complete(i)]
+        return [list(self._s["archive"][i]["u"]) for i in idx]
 
     # ------------------------------------------------------------------ ask
     def ask(self) -> Request:
@@ -734,12 +964,14 @@ class TrustRegion:
     def _hf_request(self, indices: list[int]) -> Request:
         o = self.options
         if o.max_hf is not None and self._s["n_hf"] + len(indices) > o.max_hf:
-            self._finish(5, f"budget of max_hf={o.max_hf} high-fidelity evaluations reached")
+            self._finish(5, f"not converged: HF budget of {o.max_hf} reached (max_hf={o.max_hf}; the next "
+                            f"request needs {len(indices)} more HF evaluation(s))")
             return self._done_request()
         return self._make_request("hf", indices)
 
     def _next_request(self) -> Request:
         s = self._s
+        o = self.options
         if s["status"] is not None:
             return self._done_request()
         if s["candidate"] is not None:
@@ -748,26 +980,74 @@ class TrustRegion:
         e = s["archive"][c]
         for fid, label in (("lf", "low"), ("hf", "high")):
             if e[f"{fid}_reason"] is not None:
-                self._finish(-1, f"{label}-fidelity evaluation failed at the initial point: {e[f'{fid}_reason']}")
+                if s["iteration"] == 0 and c == 0:
+                    self._finish(-1, f"{label}-fidelity evaluation failed at the initial point: {e[f'{fid}_reason']}")
+                else:
+                    self._finish(7, f"not converged: {label}-fidelity evaluation failed at the centre: "
+                                    f"{e[f'{fid}_reason']}")
                 return self._done_request()
-        need = [c] + [i for i in self._select_probes() if i != c]
-        lf_missing = [i for i in need if self._state_of(s["archive"][i], "lf") == "none"]
-        if lf_missing:
-            return self._make_request("lf", lf_missing)
-        hf_missing = [i for i in need if self._state_of(s["archive"][i], "hf") == "none"
-                      and self._state_of(s["archive"][i], "lf") == "ok"]
-        if hf_missing:
-            return self._hf_request(hf_missing)
-        if s["iteration"] >= self.options.max_iter:
-            self._finish(4, f"maximum number of iterations max_iter={self.options.max_iter} reached")
+        while True:
+            need = [c] + [i for i in self._select_probes() if i != c]
+            lf_missing = [i for i in need if self._state_of(s["archive"][i], "lf") == "none"]
+            if lf_missing:
+                return self._make_request("lf", lf_missing)
+            hf_missing = [i for i in need if self._state_of(s["archive"][i], "hf") == "none"
+                          and self._state_of(s["archive"][i], "lf") == "ok"]
+            if hf_missing:
+                return self._hf_request(hf_missing)
+            if s["status"] is not None:
+                return self._done_request()
+            # criticality test on the complete model at the centre
+            _, e1, g = self._model()
+            self._update_curvature(c, e1)
+            chi = criticality(self.center_unit, self._values(c, "hf"), g, o.penalty)
+            s["criticality"] = {"center": c, "radius": float(s["radius"]), "chi": float(chi)}
+            feasible = float(np.max(self._values(c, "hf")[1:], initial=0.0)) <= o.feas_tol
+            if chi > o.gtol or not feasible:  # stationary but infeasible: let the steps reduce the violation
+                break
+            if self._at_floor():
+                self._finish(1, f"converged: criticality measure {chi:.3g} <= gtol={o.gtol:g} at the minimum "
+                                f"radius {s['radius']:.3g}")
+                return self._done_request()
+            # criticality step: the model is stationary; check it at the smallest radius
+            s["radius"] = o.radius_tol if o.gradient == "fd" else max(o.radius_tol, o.shrink * float(s["radius"]))
+        if s["iteration"] >= o.max_iter:
+            self._finish(4, f"not converged: iteration limit max_iter={o.max_iter} reached")
             return self._done_request()
         return self._make_request("lf_subproblem", subproblem=self._subproblem())
+
+    def _update_curvature(self, c: int, e1: np.ndarray) -> None:
+        """SR1 update of the correction curvature ``B`` with the slopes at the previous and
+        the current centre (skipped when the LF model changed in between: ``B`` restarts)."""
+        s = self._s
+        k, n = e1.shape
+        q = s["curvature"]
+        if q is None or q["lf_version"] != s["lf_version"]:
+            B = np.zeros((k, n, n))
+        else:
+            B = np.asarray(q["B"], dtype=float).reshape(k, n, n)
+            if q["center"] != c:
+                d = self._u(c) - self._u(q["center"])
+                y = e1 - np.asarray(q["e1"], dtype=float)
+                for j in range(k):
+                    r = y[j] - B[j] @ d
+                    den = float(d @ r)
+                    if abs(den) > 1e-8 * float(np.linalg.norm(d)) * float(np.linalg.norm(r)) and abs(den) > 0:
+                        upd = B[j] + np.outer(r, r) / den
+                        if np.all(np.isfinite(upd)):
+                            B[j] = upd
+        s["curvature"] = {"center": c, "lf_version": copy.deepcopy(s["lf_version"]),
+                          "e1": [[float(v) for v in row] for row in e1],
+                          "B": [[[float(v) for v in row] for row in mat] for mat in B]}
 
     def _subproblem(self) -> Subproblem:
         o = self.options
         uc = self.center_unit
         r = float(self._s["radius"])
         e0, e1 = self._correction()
+        q = self._s["curvature"]
+        hess = () if o.hessian == "none" or q is None else \
+            tuple(tuple(tuple(float(v) for v in row) for row in mat) for mat in q["B"])
         return Subproblem(
             center=tuple(float(v) for v in uc), radius=r,
             lower=tuple(float(v) for v in np.maximum(0.0, uc - r)),
@@ -775,7 +1055,7 @@ class TrustRegion:
             lf_center=tuple(float(v) for v in self._values(self._s["center"], "lf")),
             correction_value=tuple(float(v) for v in e0),
             correction_gradient=tuple(tuple(float(v) for v in row) for row in e1),
-            penalty=o.penalty, fd_step=o.lf_fd_step, fd_scheme=o.lf_fd_scheme, maxiter=o.lf_maxiter,
+            correction_hessian=hess, penalty=o.penalty, fd_step=o.lf_fd_step, fd_scheme=o.lf_fd_scheme, maxiter=o.lf_maxiter,
             ftol=o.lf_ftol, problem=copy.deepcopy(self._s["problem"]))
 
     # ------------------------------------------------------------------ tell
@@ -788,8 +1068,8 @@ class TrustRegion:
             Results in the order of ``request.points`` for ``"lf"``/``"hf"``; the
             subproblem solution for ``"lf_subproblem"``.
         request_id : int, optional
-            Id of the request answered. A reply to an already answered request is a
-            logged no-op (returns ``False``); a reply to an unknown id raises.
+            Id of the request answered. A reply to an already answered (or withdrawn)
+            request is a logged no-op (returns ``False``); a reply to an unknown id raises.
 
         Returns
         -------
@@ -800,7 +1080,7 @@ class TrustRegion:
         pend = s["pending"]
         if request_id is not None and (pend is None or request_id != pend["request"]["id"]):
             if request_id < s["next_id"] and (pend is None or request_id < pend["request"]["id"]):
-                logger.info("trust region: reply to request %d already applied; ignored", request_id)
+                logger.info("trust region: reply to request %d already applied (or withdrawn); ignored", request_id)
                 return False
             raise StateError(f"request_id {request_id} does not match the pending request "
                              f"{None if pend is None else pend['request']['id']}")
@@ -898,35 +1178,33 @@ class TrustRegion:
 
     def _no_progress(self, merit_c: float, step_norm: float, predicted: float | None,
                      lf_reason: str | None, common: dict) -> None:
-        """The subproblem found no worthwhile step: stop, or shrink the radius and retry.
+        """The subproblem found no worthwhile step: shrink the radius, or stop at the floor.
 
-        With ``gradient="regression"`` the correction gradient is only accurate to the
-        scale of the radius, so the radius is halved (a smaller fit region, closer probes)
-        until it falls below ``radius_tol``; with ``"fd"`` or ``"zeroth"`` the run stops.
-        A failed LF evaluation at the candidate always shrinks the radius.
+        The corrected model is first-order consistent, so a model that predicts no
+        reduction at the minimum radius certifies (approximate) stationarity: converged,
+        status 3. A failed LF evaluation at the candidate shrinks the radius too; at the
+        floor the run stops without convergence (status 7).
         """
         o = self.options
         s = self._s
         if step_norm <= o.xtol:
-            code, note = 2, f"subproblem step {step_norm:.3g} below xtol={o.xtol:g}"
+            note = f"subproblem step {step_norm:.3g} below xtol={o.xtol:g}"
         elif lf_reason is not None:
-            code, note = 1, f"no usable candidate: {lf_reason}"
+            note = f"no usable candidate: {lf_reason}"
         else:
-            code, note = 3, f"predicted merit reduction {predicted:.3g} below ftol={o.ftol:g}"
-        if code != 1 and o.gradient != "regression":
+            note = f"predicted merit reduction {predicted:.3g} below ftol={o.ftol:g}"
+        if self._at_floor():
             self._record(merit=merit_c, accepted=False, predicted=predicted, new_radius=s["radius"],
-                         note=note, **common)
-            self._finish(code, f"converged: {note}")
+                         note=note + " at the minimum radius", **common)
+            if lf_reason is not None and step_norm > o.xtol:
+                self._finish(7, f"not converged: {note} at the minimum radius {s['radius']:.3g}")
+            else:
+                self._finish(3, f"converged: {note} at the minimum radius {s['radius']:.3g}")
             return
-        new_r = o.shrink * s["radius"]
+        new_r = max(o.shrink * s["radius"], o.radius_tol)
         self._record(merit=merit_c, accepted=False, predicted=predicted, new_radius=new_r,
                      note=note + "; radius shrunk", **common)
         s["radius"] = new_r
-        if new_r < o.radius_tol:
-            if code == 1:
-                self._finish(1, f"converged: trust radius {new_r:.3g} below radius_tol={o.radius_tol:g}")
-            else:
-                self._finish(code, f"converged: {note} down to radius {new_r:.3g} < radius_tol={o.radius_tol:g}")
 
     def _finish_step(self) -> None:
         s = self._s
@@ -961,34 +1239,42 @@ class TrustRegion:
                      actual=actual, new_radius=new_r, note=note)
         s["radius"] = new_r
         s["candidate"] = None
-        if accepted and actual <= o.ftol * (1.0 + abs(merit_c)):
-            self._finish(3, f"converged: merit reduction {actual:.3g} below ftol (ftol={o.ftol:g})")
-        elif new_r < o.radius_tol:
-            self._finish(1, f"converged: trust radius {new_r:.3g} below radius_tol={o.radius_tol:g}")
+        if not accepted and s["curvature"] is not None and RESET_CURVATURE_ON_REJECT:
+            q = s["curvature"]
+            q["B"] = [[[0.0 for _ in row] for row in mat] for mat in q["B"]]
+        if not accepted and self._at_floor(radius):
+            why = "HF evaluation failed" if e["hf_reason"] is not None else \
+                f"HF merit {'rose' if (actual or 0.0) <= 0 else 'fell too little'} (ratio {ratio:.3g})"
+            if e["hf_reason"] is not None:
+                self._finish(7, f"not converged: the step at the minimum radius {radius:.3g} failed in HF: "
+                                f"{e['hf_reason']}")
+            else:
+                self._finish(2, f"converged: no HF-improving step at the minimum radius {radius:.3g} ({why})")
 
     def _update_radius(self, radius: float, step_norm: float, ratio: float | None) -> float:
-        """Radius after a step (``ratio=None``: rejected).
+        """Radius after a step (``ratio=None``: rejected), never below ``radius_tol``.
 
         Rejected: ``shrink * radius``. Accepted with ``ratio < eta_grow``:
         ``max(shrink * radius, |s|)``. Accepted with ``ratio >= eta_grow``:
         ``max(shrink * radius, grow * |s|)`` capped at ``max_radius``, which grows the
         radius when the step reached the boundary and lets it follow the step length
-        otherwise (Powell's rule: a radius much larger than the steps would keep far,
-        stale points in the correction fit).
+        otherwise (Powell's rule).
         """
         o = self.options
         if ratio is None:
-            return o.shrink * radius
-        if ratio < o.eta_grow:
-            return max(o.shrink * radius, step_norm)
-        return min(max(o.shrink * radius, o.grow * step_norm), o.max_radius)
+            r = o.shrink * radius
+        elif ratio < o.eta_grow:
+            r = max(o.shrink * radius, step_norm)
+        else:
+            r = min(max(o.shrink * radius, o.grow * step_norm), o.max_radius)
+        return max(r, o.radius_tol)
 
     def stop(self, message: str = "stopped by the caller") -> None:
-        """Stop the run (status 6); :meth:`result` still returns the best point."""
+        """Stop the run (status 6, not converged); :meth:`result` still returns the best point."""
         if self._s["status"] is None:
             self._s["pending"] = None
             self._s["candidate"] = None
-            self._finish(6, message)
+            self._finish(6, f"not converged: {message}")
 
     # ------------------------------------------------------------------ result
     def best_index(self) -> int | None:
@@ -1011,22 +1297,26 @@ class TrustRegion:
         return best
 
     def result(self) -> OptimizeResult:
-        """:class:`OptimizeResult` with the best feasible HF point evaluated so far."""
+        """:class:`OptimizeResult` with the best feasible HF point evaluated so far.
+
+        ``converged`` is True only for the convergence statuses 1-3; ``success`` is
+        converged and feasible; ``at_bounds`` names the variables at a bound.
+        """
         s = self._s
         status = s["status"] if s["status"] is not None else 0
         message = s["message"] or "not finished"
-        success = status in STATUS_CONVERGED
+        converged = status in STATUS_CONVERGED
         i = self.best_index()
         if i is None:
             problem = self.problem if self.problem.scales_resolved else self.problem.with_scales({})
             nan = {m: float("nan") for m in problem.metric_names}
             return make_result(problem, np.array(s["x0"]), nan, feas_tol=self.options.feas_tol, success=False,
                                status=status, message=message, n_lf=s["n_lf"], n_hf=s["n_hf"],
-                               nit=s["iteration"], history=self.history, fidelity="multi")
+                               nit=s["iteration"], history=self.history, fidelity="multi", converged=False)
         return make_result(self.problem, self._u(i), _metrics_from_state(s["archive"][i]["hf"]),
-                           feas_tol=self.options.feas_tol, success=success, status=status, message=message,
+                           feas_tol=self.options.feas_tol, success=converged, status=status, message=message,
                            n_lf=s["n_lf"], n_hf=s["n_hf"], nit=s["iteration"], history=self.history,
-                           fidelity="multi")
+                           fidelity="multi", converged=converged)
 
 
 # ----------------------------------------------------------------------------- subproblem solver
@@ -1077,11 +1367,10 @@ def solve_subproblem(subproblem: Subproblem | Request | Mapping,
     lo = np.asarray(sub.lower)
     hi = np.asarray(sub.upper)
     lfc = np.asarray(sub.lf_center)
-    e0, e1 = sub.arrays()
     h = sub.fd_step
 
     def corr(u: np.ndarray) -> np.ndarray:
-        return e0 + e1 @ (u - c)
+        return sub.correction(u)
     mu = sub.penalty
 
     def key(u: np.ndarray) -> tuple:
@@ -1139,7 +1428,7 @@ def solve_subproblem(subproblem: Subproblem | Request | Mapping,
         jac = np.empty((1 + m, n))
         for i in range(n):
             jac[:, i] = (vu[i] - vd[i]) / (ups[i][i] - dns[i][i])
-        jac = jac + e1
+        jac = jac + sub.correction_jacobian(u)
         jac_cache[k] = jac
         return jac
 

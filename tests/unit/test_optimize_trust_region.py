@@ -40,7 +40,7 @@ def rosen_lf(p):
 
 
 ROSEN = Problem([Variable("x", -2.0, 2.0, -1.2), Variable("y", -2.0, 2.0, 1.0)], [Objective("f", scale=1.0)])
-TIGHT = TrustRegionOptions(radius_tol=1e-4, xtol=1e-8, ftol=1e-12, fd_step=3e-4, lf_fd_step=1e-6, max_iter=300)
+TIGHT = TrustRegionOptions(radius_tol=1e-4, xtol=1e-8, ftol=1e-12, fd_step=1e-6, lf_fd_step=1e-6, max_iter=300)
 
 
 def drive(tr: TrustRegion, ev: FunctionEvaluator, *, roundtrip: bool = False, max_steps: int = 10_000):
