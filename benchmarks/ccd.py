@@ -5,9 +5,11 @@ for each design the DFSM is *updated* from the nominal one (51.75 m, fitted on t
 at ``x_init``) with fewer, shorter HF runs (:func:`dfsm_core.identify.update_dfsm`, ridge
 pull towards the nominal model), then weighted-sum problems of the two objectives
 ``DEL_t`` and generator-speed std, each normalized by its HF value at ``x_init`` on the
-nominal design, are solved with the multi-fidelity trust region (the same two-stage
-strategy as ``benchmarks.multifidelity``), subject to the overspeed constraint. Every
-point reported is evaluated in HF. Prints each design's front, the combined front with the
+nominal design, are solved with the multi-fidelity trust region (the same first-order
+consistent method and options as ``benchmarks.multifidelity``), subject to the overspeed
+constraint. Every point reported is evaluated in HF and says whether its trust region
+converged (``converged`` per point; a point whose run stopped on ``--max-hf`` is marked
+not converged, with the reason). Prints each design's front, the combined front with the
 design that contributes each point and, as the last line, one JSON object.
 
     python -m benchmarks.ccd [--designs 45,51.75,58] [--weights 1:0,0.5:0.5,0:1]
@@ -20,6 +22,7 @@ import sys
 import time
 import warnings
 
+from benchmarks.multifidelity import MF_OPTIONS
 from dfsm_core.optimize.problem import OptimizeWarning
 from dfsm_core.studies import StudySpec, run_study
 
@@ -47,10 +50,8 @@ def spec_dict(args) -> dict:
                        "fit": {"margin": 0.01}},
         },
         "optimizer": {
-            "stages": [
-                {"gradient": "zeroth", "initial_radius": 1.0, "max_radius": 1.0, "max_hf": 2},
-                {"gradient": "regression", "initial_radius": 0.25, "fd_step": 0.05, "fit_factor": 1.5},
-            ],
+            "trust_region": {k: v for k, v in MF_OPTIONS.to_dict().items()
+                             if k in ("initial_radius", "fd_step", "radius_tol", "gtol", "gradient", "hessian")},
             "max_hf": args.max_hf,
             "subproblem": {"solver": "batched", "rounds": args.rounds},
         },
@@ -66,7 +67,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--duration", type=float, default=300.0)
     ap.add_argument("--transient", type=float, default=100.0)
     ap.add_argument("--update-duration", type=float, default=250.0, help="length of the DFSM update runs [s]")
-    ap.add_argument("--max-hf", type=int, default=7, help="HF budget of one weighted problem")
+    ap.add_argument("--max-hf", type=int, default=40, help="HF budget of one weighted problem (reaching it: "
+                                                          "the point is marked not converged)")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of the batched subproblem solver")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", OptimizeWarning)
@@ -93,14 +95,17 @@ def main(argv=None) -> dict:
     for i, (design, front) in enumerate(zip(res.designs, res.fronts)):
         print(f"column spacing {design:g} m: {len(front.points)} points, {len(front.front)} on its front")
         print(f"  {'w_DEL':>5} {'w_std':>5}  {'omega_pc':>8} {'zeta_pc':>7} {'Fl_Kp':>7} {'ptfm_f':>6}  "
-              f"{'DEL_t [kN m]':>12} {'std [rpm]':>9} {'overspeed':>9} {'HF':>3} {'LF':>5} front")
+              f"{'DEL_t [kN m]':>12} {'std [rpm]':>9} {'overspeed':>9} {'HF':>3} {'LF':>5} conv front")
         for j, p in enumerate(front.points):
             r = p.result
             w = p.weights or {}
             print(f"  {w.get('del_t', 0):5.2f} {w.get('gen_speed_std', 0):5.2f}  {p.x['omega_pc']:8.3f} "
                   f"{p.x['zeta_pc']:7.3f} {p.x['Fl_Kp']:7.2f} {p.x['ptfm_freq']:6.3f}  "
                   f"{p.objectives['del_t'] / 1e3:12.4g} {p.objectives['gen_speed_std'] * 60 / (2 * 3.14159265):9.4f} "
-                  f"{r.metrics['overspeed_ratio']:9.3f} {r.n_hf:3d} {r.n_lf:5d} {'*' if j in front.front else ''}")
+                  f"{r.metrics['overspeed_ratio']:9.3f} {r.n_hf:3d} {r.n_lf:5d} {'yes' if r.converged else 'no ':>4} "
+                  f"{'*' if j in front.front else ''}")
+            if not r.converged:
+                print(f"    not converged: {r.message}")
         out_fronts.append({"design": design, "points": len(front.points), "front_points": len(front.front)})
     comb = res.combined
     print(f"\ncombined front ({len(comb.front)} of {len(comb.points)} points):")
@@ -138,6 +143,11 @@ def main(argv=None) -> dict:
                             "gen_speed_std": p.objectives["gen_speed_std"], "weights": p.weights, "x": p.x}
                            for p in comb.front_points],
         "all_feasible": all(p.feasible for p in comb.points),
+        "points_converged": sum(1 for p in comb.points if p.converged),
+        "points_not_converged": [{"design": p.design, "weights": p.weights, "message": p.result.message}
+                                 for p in comb.points if not p.converged],
+        "front_converged": [bool(p.converged) for p in comb.front_points],
+        "hf_calls_per_point": [p.result.n_hf for p in comb.points],
         "per_design_s": {k: round(v, 1) for k, v in _durations(t_design, t0, runtime).items()},
         "runtime_s": round(runtime, 1),
     }

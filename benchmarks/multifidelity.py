@@ -1,56 +1,166 @@
-"""Benchmark: the paper's controller optimization study, LF vs HF vs multi-fidelity.
+"""Benchmark: the paper's controller study from three starts, LF-only vs MF vs HF-only.
 
 Prob. "multifid-formulation" of the paper on the built-in reference plant (the OpenFAST
 stand-in) with the real compiled ROSCO at high fidelity: minimize the Weibull-weighted
 tower-base DEL_t over ``x_c = [omega_pc, zeta_pc, Fl_Kp, ptfm_freq]`` subject to
-``max(omega_g) <= 1.25 omega_g,rated``, from ``x_init = [0.18, 2.2, -4.9, 0.2]``, on
-rated-region mean winds 10-18 m/s with a few seeds each and shortened runs.
+``max(omega_g) <= 1.25 omega_g,rated``, on 5 mean winds 10-18 m/s x 2 seeds, 300 s runs.
 
-1. The DFSM is fitted on the HF runs at ``x_init`` (those runs are also the HF
-   evaluation of ``x_init``: the build costs no extra HF call).
-2. LF only (COBYQA on DFSM + FastRosco), HF only (COBYQA on reference plant + ROSCO) and
-   multi-fidelity (two trust-region stages with the batched subproblem solver:
-   ``gradient="zeroth"`` over the whole box, then ``gradient="regression"`` locally) run
-   from ``x_init``; each method has its own HF cache, so HF calls are counted per method.
-3. Every optimum is evaluated in HF; a check of the controller step (0.05 s against
-   0.01 s, same inputs) at ``x_init`` and at the MF optimum closes the run.
+The DFSM is fitted once, on the HF runs at the paper's ``x_init`` (they are also the HF
+evaluation of ``x_init``). Then, from each of the three fixed starts
 
-Prints a table like the paper's and, as the last line, one JSON object.
+    STARTS[0] = [0.18, 2.2, -4.9, 0.2]     (the paper's x_init)
+    STARTS[1] = [0.24, 1.4, -12.0, 0.30]
+    STARTS[2] = [0.14, 2.7, -22.0, 0.10]
 
-    python -m benchmarks.multifidelity [--seeds 2] [--duration 300] [--no-dt-check]
+(inside the bounds [0.1, 0.6, -40, 0] .. [0.3, 3.0, 0, 0.4]), three methods run, each with
+its own HF cache so that HF calls are counted per run:
+
+- LF only: COBYQA on DFSM + FastRosco, its optimum then evaluated in HF;
+- MF: the first-order consistent multi-fidelity trust region of
+  :mod:`dfsm_core.optimize.trust_region` (options ``MF_OPTIONS``, batched subproblem solver);
+- HF only: COBYQA on the reference plant + ROSCO with tight tolerances (``HF_OPTIONS``:
+  final radius 1e-3 of the range), run to its own convergence.
+
+The reference optimum is the best HF-feasible DEL_t found by any HF-only run; every gap is
+the relative HF DEL_t difference to it. ``roundoff_spread`` is the relative HF DEL_t
+difference between the MF run from ``STARTS[0]`` and the same run with every LF value
+multiplied by ``1 + 1e-12``.
+
+Prints a table per start and, as the last line, one JSON object with ``starts``,
+``mf_converged`` (count), ``hf_calls_mf``, ``hf_batches_mf`` (sequential HF rounds: the HF
+wall time with enough hifi workers), ``hf_calls_hf``, ``rel_gap_mf``, ``rel_gap_lf``,
+``roundoff_spread``, ``wall_s`` and details.
+
+    python -m benchmarks.multifidelity [--jobs 3] [--seeds 2] [--duration 300]
+
+``--jobs N`` runs the starts in N processes (the figures do not depend on it).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 import warnings
-
-import numpy as np
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 
 from benchmarks._common import add_fit_options, fit_options
 from dfsm_core.loadcases import dlc16_set
-from dfsm_core.optimize import InMemoryCache, SingleFidelityOptions, TrustRegionOptions, controller_problem
-from dfsm_core.optimize.drivers import run_high, run_low
+from dfsm_core.optimize import (
+    EvalResult,
+    InMemoryCache,
+    SingleFidelityOptions,
+    TrustRegionOptions,
+    controller_problem,
+)
+from dfsm_core.optimize.drivers import run_high, run_low, run_multifidelity
 from dfsm_core.optimize.evaluators import ControllerEvaluator, solve_subproblem_batched
 from dfsm_core.optimize.problem import OptimizeWarning
-from dfsm_core.studies import fit_dfsm_at, run_multifidelity_stages
+from dfsm_core.studies import fit_dfsm_at
 
 WINDS = (10.0, 12.0, 14.0, 16.0, 18.0)
-X_INIT = {"omega_pc": 0.18, "zeta_pc": 2.2, "Fl_Kp": -4.9, "ptfm_freq": 0.2}
-
-#: The multi-fidelity strategy (options of the existing engine; see the module docstring).
-MF_STAGES = (
-    TrustRegionOptions(gradient="zeroth", initial_radius=1.0, max_radius=1.0, max_hf=2),
-    TrustRegionOptions(gradient="regression", initial_radius=0.25, fd_step=0.05, fit_factor=1.5),
+NAMES = ("omega_pc", "zeta_pc", "Fl_Kp", "ptfm_freq")
+STARTS = (
+    dict(zip(NAMES, (0.18, 2.2, -4.9, 0.2))),
+    dict(zip(NAMES, (0.24, 1.4, -12.0, 0.30))),
+    dict(zip(NAMES, (0.14, 2.7, -22.0, 0.10))),
 )
-MF_MAX_HF = 8
+#: The MF method: FD slopes of 2 % of each range at every centre (rainflow DEL is not smooth
+#: below ~1 %), radius floor 2 %, a safety budget (reaching it is reported as not converged).
+MF_OPTIONS = TrustRegionOptions(initial_radius=0.25, fd_step=0.02, radius_tol=0.02, gtol=1e-3, max_hf=80)
 SOLVER_ROUNDS = 4
+#: HF-only and LF-only COBYQA: tight final radius, a budget it should not reach.
+HF_OPTIONS = SingleFidelityOptions(max_evals=250, initial_radius=0.2, radius_tol=1e-3)
+LF_OPTIONS = SingleFidelityOptions(max_evals=400, initial_radius=0.2, radius_tol=1e-3)
+ROUNDOFF = 1e-12
+
+_CTX: dict = {}
+
+
+class _PerturbedLF:
+    """LF metrics times ``1 + eps``; HF untouched."""
+
+    def __init__(self, inner, eps: float):
+        self.inner = inner
+        self.eps = eps
+
+    def evaluate(self, points, fidelity):
+        out = self.inner.evaluate(points, fidelity)
+        if fidelity != "low":
+            return out
+        return [EvalResult(metrics={k: v * (1.0 + self.eps) for k, v in r.metrics.items()}, reason=r.reason)
+                if not r.failed else r for r in out]
 
 
 def _fmt_x(x: dict) -> str:
-    return "[" + ", ".join(f"{x[k]:.3g}" if abs(x[k]) < 10 else f"{x[k]:.2f}" for k in X_INIT) + "]"
+    return "[" + ", ".join(f"{x[k]:.3g}" if abs(x[k]) < 10 else f"{x[k]:.2f}" for k in NAMES) + "]"
+
+
+def _mf(ev, x0):
+    return run_multifidelity(_CTX["problem"], ev, x0, options=MF_OPTIONS,
+                             solver=lambda s, f: solve_subproblem_batched(s, f, rounds=SOLVER_ROUNDS))
+
+
+def _hf_batches(res) -> int:
+    """Sequential HF rounds of a trust-region run: the start batch, then one per candidate
+    and one per FD batch of an accepted centre (what n hifi workers wait for)."""
+    n = 1
+    for h in res.history:
+        if h.actual is not None or h.note.startswith("high-fidelity evaluation failed"):
+            n += 1
+        if h.accepted:
+            n += 1
+    return n
+
+
+def _run_start(k: int) -> dict:
+    warnings.simplefilter("ignore", OptimizeWarning)
+    problem, model = _CTX["problem"], _CTX["model"]
+    x0 = STARTS[k]
+    out: dict = {"start": k, "x0": x0}
+    t0 = time.perf_counter()
+    fit_ev = _CTX["fit_ev"]
+    # the MF evaluator keeps the DFSM's training runs (the HF evaluation of x_init) in its cache;
+    # HF calls are counted by the trust region (distinct points asked for), not by cache misses
+    mf_ev = fit_ev.replace(model=model)
+    # LF only
+    lf_ev = mf_ev.replace(cache=InMemoryCache())
+    r_lf = run_low(problem, lf_ev, x0, options=LF_OPTIONS)
+    # MF
+    t1 = time.perf_counter()
+    r_mf = _mf(mf_ev, x0)
+    mf_s = time.perf_counter() - t1
+    # HF only
+    hf_ev = fit_ev.replace(cache=InMemoryCache())
+    t2 = time.perf_counter()
+    r_hf = run_high(problem, hf_ev, x0, options=_CTX["hf_options"])
+    hf_s = time.perf_counter() - t2
+    # HF at the LF optimum (the MF and HF results are HF values already)
+    ver = fit_ev.replace(cache=InMemoryCache())
+    at_lf = ver.evaluate([dict(r_lf.x)], "high")[0].metrics
+    out.update(
+        lf={"x": r_lf.x, "n_lf": r_lf.n_lf, "converged": r_lf.converged, "message": r_lf.message,
+            "del_t_hf": at_lf["del_t"], "overspeed_hf": at_lf["overspeed_ratio"],
+            "feasible_hf": bool(at_lf["overspeed_ratio"] <= 1.25)},
+        mf={"x": r_mf.x, "n_hf": r_mf.n_hf, "n_lf": r_mf.n_lf, "hf_batches": _hf_batches(r_mf),
+            "converged": r_mf.converged, "status": r_mf.status, "message": r_mf.message,
+            "at_bounds": r_mf.at_bounds, "del_t_hf": r_mf.metrics["del_t"],
+            "overspeed_hf": r_mf.metrics["overspeed_ratio"], "feasible_hf": r_mf.feasible, "nit": r_mf.nit,
+            "wall_s": round(mf_s, 1)},
+        hf={"x": r_hf.x, "n_hf": r_hf.n_hf, "converged": r_hf.converged, "message": r_hf.message,
+            "at_bounds": r_hf.at_bounds, "del_t_hf": r_hf.metrics["del_t"],
+            "overspeed_hf": r_hf.metrics["overspeed_ratio"], "feasible_hf": r_hf.feasible,
+            "wall_s": round(hf_s, 1)},
+        t_hf_point_s=round(hf_ev.stats()["high"]["per_point_s"], 3),
+    )
+    if k == 0:  # round-off: the same MF run with LF values perturbed by 1e-12 (HF cache shared)
+        r_p = _mf(_PerturbedLF(mf_ev, ROUNDOFF), x0)
+        out["mf_perturbed"] = {"x": r_p.x, "n_hf": r_p.n_hf, "converged": r_p.converged,
+                               "del_t_hf": r_p.metrics["del_t"], "message": r_p.message}
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    return out
 
 
 def main(argv=None) -> dict:
@@ -60,9 +170,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--duration", type=float, default=300.0, help="run length incl. transient [s]")
     ap.add_argument("--transient", type=float, default=100.0)
     ap.add_argument("--dt", type=float, default=0.05, help="controller and input step [s]")
-    ap.add_argument("--max-evals", type=int, default=80, help="budget of the single-fidelity runs")
-    ap.add_argument("--mf-max-hf", type=int, default=MF_MAX_HF)
-    ap.add_argument("--no-dt-check", action="store_true")
+    ap.add_argument("--starts", type=str, default="0,1,2", help="indices into STARTS")
+    ap.add_argument("--jobs", type=int, default=1, help="processes (one start each)")
+    ap.add_argument("--hf-max-evals", type=int, default=HF_OPTIONS.max_evals,
+                    help="budget of the HF-only runs (a smoke test only: the benchmark's is not reached)")
     add_fit_options(ap)
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", OptimizeWarning)
@@ -71,120 +182,73 @@ def main(argv=None) -> dict:
     cases = dlc16_set(winds, args.seeds, args.duration, args.dt, transient=args.transient)
     problem = controller_problem()
     print(f"load cases: {len(cases)} ({len(winds)} mean winds x {args.seeds} seeds, {args.duration:g} s, "
-          f"transient {args.transient:g} s, dt {args.dt:g} s); Weibull mass covered {sum(cases.weights):.3f}")
-
-    # --- DFSM from the HF runs at x_init (the MF evaluator keeps them as its x_init evaluation)
-    mf_ev = ControllerEvaluator(cases, cache=InMemoryCache())
-    t0 = time.perf_counter()
+          f"transient {args.transient:g} s, dt {args.dt:g} s); Weibull mass covered {sum(cases.weights):.3f}",
+          flush=True)
+    fit_ev = ControllerEvaluator(cases, cache=InMemoryCache())
     fit = {"margin": 0.01, **fit_options(args)}
-    model, info = fit_dfsm_at(mf_ev, X_INIT, fit=fit)
-    build_s = time.perf_counter() - t0
-    mf_ev = mf_ev.replace(model=model, keep_counts=True)
-    init = info["result"].metrics
-    lf_init = mf_ev.evaluate([X_INIT], "low")[0].metrics
+    model, info = fit_dfsm_at(fit_ev, STARTS[0], fit=fit)
     print(f"DFSM: {info['hf_runs']} HF runs in {info['hf_s']:.1f} s, fit {info['fit_s']:.1f} s "
-          f"(margin {info['margin']:g}, bins {info['winds']}); at x_init LF/HF DEL_t "
-          f"{lf_init['del_t'] / init['del_t']:.3f}, overspeed {lf_init['overspeed_ratio']:.3f}/"
-          f"{init['overspeed_ratio']:.3f}")
+          f"(margin {info['margin']:g}, bins {info['winds']})", flush=True)
+    hf_options = SingleFidelityOptions.from_dict({**HF_OPTIONS.to_dict(), "max_evals": args.hf_max_evals})
+    _CTX.update(problem=problem, cases=cases, model=model, fit_ev=fit_ev, hf_options=hf_options)
+    starts = [int(s) for s in args.starts.split(",")]
+    if args.jobs > 1:
+        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
+            runs = list(pool.map(_run_start, starts))
+    else:
+        runs = [_run_start(k) for k in starts]
 
-    # --- LF only
-    lf_ev = mf_ev.replace(cache=InMemoryCache())
-    t0 = time.perf_counter()
-    res_lf = run_low(problem, lf_ev, X_INIT, options=SingleFidelityOptions(max_evals=args.max_evals))
-    lf_s = time.perf_counter() - t0
-    print(f"LF only: {res_lf.n_lf} LF calls in {lf_s:.0f} s; {res_lf.message}")
-
-    # --- HF only
-    hf_ev = ControllerEvaluator(cases, cache=InMemoryCache())
-    t0 = time.perf_counter()
-    res_hf = run_high(problem, hf_ev, X_INIT, options=SingleFidelityOptions(max_evals=args.max_evals))
-    hf_s = time.perf_counter() - t0
-    print(f"HF only: {res_hf.n_hf} HF calls in {hf_s:.0f} s; {res_hf.message}")
-
-    # --- multi-fidelity
-    t0 = time.perf_counter()
-    res_mf = run_multifidelity_stages(problem, mf_ev, X_INIT, MF_STAGES, max_hf=args.mf_max_hf,
-                                      solver=lambda s, f: solve_subproblem_batched(s, f, rounds=SOLVER_ROUNDS))
-    mf_s = time.perf_counter() - t0
-    print(f"MF: {res_mf.n_lf} LF + {res_mf.n_hf} HF calls in {mf_s:.0f} s; {res_mf.message}")
-
-    # --- HF at every optimum (the HF-only cache already holds its own points)
-    ver = hf_ev.replace()
-    at = {name: ver.evaluate([dict(r.x)], "high")[0].metrics for name, r in
-          (("lf", res_lf), ("mf", res_mf), ("hf", res_hf))}
-    d_hf = at["hf"]["del_t"]
-    rows = [("Low-fidelity", res_lf.n_lf, "--", res_lf.x, at["lf"]),
-            ("Multi-fidelity", res_mf.n_lf, res_mf.n_hf, res_mf.x, at["mf"]),
-            ("High-fidelity", "--", res_hf.n_hf, res_hf.x, at["hf"])]
-    print()
-    print(f"x_init = {_fmt_x(X_INIT)}: DEL_t,HF = {init['del_t'] / 1e3:.4g} kN m, overspeed ratio "
-          f"{init['overspeed_ratio']:.3f}")
-    print(f"{'Fidelity':<15} {'LF calls':>8} {'HF calls':>8}  {'x_c':<30} {'DEL_t,HF at x_c':>16} "
-          f"{'w_g/w_g,rated':>13} {'vs HF opt':>9}")
-    for name, nl, nh, x, m in rows:
-        print(f"{name:<15} {nl!s:>8} {nh!s:>8}  {_fmt_x(x):<30} {m['del_t'] / 1e3:>11.4g} kN m "
-              f"{m['overspeed_ratio']:>13.3f} {100 * (m['del_t'] / d_hf - 1):>8.2f}%")
-
-    # --- controller step check
-    dt_check = None
-    if not args.no_dt_check:
-        fine = ControllerEvaluator(cases, dt=0.01)
-        coarse = ver
-        t0 = time.perf_counter()
-        pts = [X_INIT, dict(res_mf.x)]
-        f_res = fine.evaluate(pts, "high")
-        c_res = coarse.evaluate(pts, "high")
-        dt_check = {
-            "dt_fine": 0.01, "dt": args.dt, "wall_s": round(time.perf_counter() - t0, 1),
-            "del_t_rel_diff": [round(c.metrics["del_t"] / f.metrics["del_t"] - 1, 4) for c, f in zip(c_res, f_res)],
-            "overspeed_diff": [round(c.metrics["overspeed_ratio"] - f.metrics["overspeed_ratio"], 4)
-                               for c, f in zip(c_res, f_res)],
-            "gen_speed_std_rel_diff": [round(c.metrics["gen_speed_std"] / f.metrics["gen_speed_std"] - 1, 4)
-                                       for c, f in zip(c_res, f_res)],
-            "improvement_ratio_fine": round(f_res[1].metrics["del_t"] / f_res[0].metrics["del_t"], 4),
-            "improvement_ratio": round(c_res[1].metrics["del_t"] / c_res[0].metrics["del_t"], 4),
-        }
-        print(f"\ncontroller step {args.dt:g} s vs 0.01 s (same inputs) at x_init and the MF optimum: DEL_t "
-              f"{dt_check['del_t_rel_diff']}, overspeed {dt_check['overspeed_diff']}, gen-speed std "
-              f"{dt_check['gen_speed_std_rel_diff']}; DEL_t(MF opt)/DEL_t(x_init) {dt_check['improvement_ratio']} "
-              f"vs {dt_check['improvement_ratio_fine']} at 0.01 s")
-
-    st_mf, st_hf, st_lf = mf_ev.stats(), hf_ev.stats(), lf_ev.stats()
-    t_hf = st_hf["high"]["per_point_s"]
-    t_lf = st_lf["low"]["per_point_s"]
-    print(f"\ntiming: HF evaluation {t_hf:.2f} s per point ({len(cases)} cases, sequential), LF evaluation "
-          f"{t_lf:.2f} s per point sequential, {st_mf['low']['per_point_s']:.2f} s per point in the MF's "
-          f"batches; total {time.perf_counter() - t_start:.0f} s")
+    feas_hf = [r["hf"]["del_t_hf"] for r in runs if r["hf"]["feasible_hf"]]
+    ref = min(feas_hf) if feas_hf else math.nan
+    for r in runs:
+        k = r["start"]
+        print(f"\nstart {k}: x0 = {_fmt_x(r['x0'])}")
+        print(f"{'Fidelity':<15} {'LF calls':>8} {'HF calls':>8}  {'x_c':<32} {'DEL_t,HF':>12} "
+              f"{'w_g/w_g,rated':>13} {'vs ref':>8}  converged")
+        for name, key, nl, nh in (("Low-fidelity", "lf", r["lf"]["n_lf"], "--"),
+                                  ("Multi-fidelity", "mf", r["mf"]["n_lf"], r["mf"]["n_hf"]),
+                                  ("High-fidelity", "hf", "--", r["hf"]["n_hf"])):
+            m = r[key]
+            print(f"{name:<15} {nl!s:>8} {nh!s:>8}  {_fmt_x(m['x']):<32} {m['del_t_hf'] / 1e3:>9.5g} kNm "
+                  f"{m['overspeed_hf']:>13.3f} {100 * (m['del_t_hf'] / ref - 1):>7.2f}%  "
+                  f"{'yes' if m['converged'] else 'no'}")
+        print(f"  MF: {r['mf']['message']}; {r['mf']['hf_batches']} sequential HF batches; at bounds "
+              f"{r['mf']['at_bounds']}")
+        print(f"  HF-only: {r['hf']['message']}")
+    r0 = next((r for r in runs if "mf_perturbed" in r), None)
+    spread = None
+    if r0 is not None:
+        spread = abs(r0["mf_perturbed"]["del_t_hf"] / r0["mf"]["del_t_hf"] - 1)
+        print(f"\nround-off: MF from start 0 with LF x (1 + {ROUNDOFF:g}): DEL_t,HF {r0['mf_perturbed']['del_t_hf']:.6g} "
+              f"vs {r0['mf']['del_t_hf']:.6g} (relative {spread:.3g}), {r0['mf_perturbed']['n_hf']} HF calls")
+    hf_mf = [r["mf"]["n_hf"] for r in runs]
+    hf_hf = [r["hf"]["n_hf"] for r in runs]
     result = {
-        "hf_calls_mf": res_mf.n_hf,
-        "hf_calls_hf": res_hf.n_hf,
-        "lf_calls_mf": res_mf.n_lf,
-        "lf_calls_lf": res_lf.n_lf,
-        "del_hf_at_init": init["del_t"],
-        "del_hf_at_lf_opt": at["lf"]["del_t"],
-        "del_hf_at_mf_opt": at["mf"]["del_t"],
-        "del_hf_at_hf_opt": d_hf,
-        "rel_gap_mf_vs_hf": at["mf"]["del_t"] / d_hf - 1,
-        "rel_gap_lf_vs_hf": at["lf"]["del_t"] / d_hf - 1,
-        "overspeed_hf_at_init": init["overspeed_ratio"],
-        "overspeed_hf_at_lf_opt": at["lf"]["overspeed_ratio"],
-        "overspeed_hf_at_mf_opt": at["mf"]["overspeed_ratio"],
-        "overspeed_hf_at_hf_opt": at["hf"]["overspeed_ratio"],
-        "mf_feasible_hf": bool(at["mf"]["overspeed_ratio"] <= 1.25),
-        "x_init": X_INIT, "x_lf": res_lf.x, "x_mf": res_mf.x, "x_hf": res_hf.x,
-        "mf_message": res_mf.message,
-        "lf_hf_del_ratio_at_init": lf_init["del_t"] / init["del_t"],
-        "dfsm_build_s": round(build_s, 2),
-        "dfsm_build_hf_runs": info["hf_runs"],
-        "t_hf_eval_s": round(t_hf, 3),
-        "t_lf_eval_s": round(t_lf, 3),
-        "t_lf_eval_batched_s": round(st_mf["low"]["per_point_s"], 3),
-        "lf_s": round(lf_s, 1), "hf_s": round(hf_s, 1), "mf_s": round(mf_s, 1),
-        "dt_check": dt_check,
-        "fit": fit,
+        "starts": [r["x0"] for r in runs],
+        "mf_converged": sum(1 for r in runs if r["mf"]["converged"]),
+        "hf_calls_mf": hf_mf,
+        "hf_batches_mf": [r["mf"]["hf_batches"] for r in runs],
+        "hf_calls_hf": hf_hf,
+        "lf_calls_mf": [r["mf"]["n_lf"] for r in runs],
+        "lf_calls_lf": [r["lf"]["n_lf"] for r in runs],
+        "rel_gap_mf": [r["mf"]["del_t_hf"] / ref - 1 for r in runs],
+        "rel_gap_lf": [r["lf"]["del_t_hf"] / ref - 1 for r in runs],
+        "rel_gap_hf": [r["hf"]["del_t_hf"] / ref - 1 for r in runs],
+        "mf_feasible_hf": [r["mf"]["feasible_hf"] for r in runs],
+        "lf_feasible_hf": [r["lf"]["feasible_hf"] for r in runs],
+        "hf_converged": sum(1 for r in runs if r["hf"]["converged"]),
+        "roundoff_spread": spread,
+        "median_hf_calls_mf": sorted(hf_mf)[len(hf_mf) // 2],
+        "hf_call_ratio_mf_vs_hf": [a / b for a, b in zip(hf_mf, hf_hf)],
+        "ref_del_t": ref,
+        "mf_messages": [r["mf"]["message"] for r in runs],
+        "mf_at_bounds": [r["mf"]["at_bounds"] for r in runs],
+        "x_mf": [r["mf"]["x"] for r in runs], "x_hf": [r["hf"]["x"] for r in runs],
+        "t_hf_point_s": [r["t_hf_point_s"] for r in runs],
+        "mf_options": MF_OPTIONS.to_dict(), "hf_options": hf_options.to_dict(),
         "cases": len(cases), "winds": winds, "seeds": args.seeds, "duration": args.duration,
-        "transient": args.transient, "dt": args.dt,
-        "runtime_s": round(time.perf_counter() - t_start, 1),
+        "jobs": args.jobs,
+        "wall_s": round(time.perf_counter() - t_start, 1),
     }
     sys.stdout.flush()
     print(json.dumps(result))

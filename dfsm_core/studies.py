@@ -54,9 +54,8 @@ Specification (YAML; every section but ``variables`` optional, defaults shown)::
     optimizer:
       method: COBYQA            # single-fidelity method (low / high)
       single: {}                # SingleFidelityOptions fields
-      trust_region: {}          # TrustRegionOptions fields (multi, one stage), or
-      stages: []                # a list of them, each stage from the previous best point
-      max_hf: null              # budget of distinct HF points over the stages
+      trust_region: {}          # TrustRegionOptions fields (multi): gradient fd, fd_step, gtol, ...
+      max_hf: null              # budget of distinct HF points (reaching it: converged false)
       subproblem: {solver: batched}   # batched (rounds, shrink, line_points) | slsqp
     ccd:                        # kind: ccd only
       plant_variable: column_spacing
@@ -98,6 +97,7 @@ from .optimize.problem import (
     CONTROLLER_VARIABLES,
     Constraint,
     EvalResult,
+    IterationRecord,
     Objective,
     OptimizeResult,
     Problem,
@@ -125,7 +125,6 @@ __all__ = [
     "build_study",
     "run_study",
     "fit_dfsm_at",
-    "run_multifidelity_stages",
 ]
 
 #: Study kinds.
@@ -462,10 +461,10 @@ class OptimizerSpec:
     """Driver options.
 
     ``method`` and ``single`` (:class:`SingleFidelityOptions` fields) for fidelity
-    ``low``/``high``; for ``multi`` either ``trust_region`` (one
-    :class:`TrustRegionOptions` dict) or ``stages`` (a list of them, run by
-    :func:`run_multifidelity_stages`), ``max_hf`` (budget of distinct HF points over the
-    stages) and ``subproblem`` (``solver: batched`` (default,
+    ``low``/``high``; for ``multi`` ``trust_region`` (:class:`TrustRegionOptions` fields:
+    the first-order consistent trust region of :mod:`dfsm_core.optimize.trust_region`),
+    ``max_hf`` (budget of distinct HF points; the same as ``trust_region.max_hf``) and
+    ``subproblem`` (``solver: batched`` (default,
     :func:`~dfsm_core.optimize.evaluators.solve_subproblem_batched` with ``rounds``,
     ``shrink``, ``line_points``) or ``solver: slsqp`` (the engine's default solver)).
     """
@@ -473,25 +472,20 @@ class OptimizerSpec:
     method: str = "COBYQA"
     single: dict = field(default_factory=dict)
     trust_region: dict = field(default_factory=dict)
-    stages: tuple[dict, ...] = ()
     max_hf: int | None = None
     subproblem: dict = field(default_factory=lambda: {"solver": "batched"})
 
     @classmethod
     def parse(cls, d: Any, path: str) -> "OptimizerSpec":
-        d = _mapping(d, path, ("method", "single", "trust_region", "stages", "max_hf", "subproblem"))
+        if "stages" in (d if isinstance(d, Mapping) else {}):
+            raise _err(f"{path}.stages", "was removed: the multi-fidelity trust region is one first-order "
+                                         "consistent method now; give its options in optimizer.trust_region")
+        d = _mapping(d, path, ("method", "single", "trust_region", "max_hf", "subproblem"))
         method = _str(d.get("method", "COBYQA"), f"{path}.method", SINGLE_METHODS)
         single = _mapping(d.get("single"), f"{path}.single", [f.name for f in fields(SingleFidelityOptions)])
         tr_fields = [f.name for f in fields(TrustRegionOptions)]
         tr = _mapping(d.get("trust_region"), f"{path}.trust_region", tr_fields)
-        raw_stages = d.get("stages") or []
-        if not isinstance(raw_stages, (list, tuple)):
-            raise _err(f"{path}.stages", "must be a list of trust-region option mappings")
-        if raw_stages and tr:
-            raise _err(f"{path}.stages", "give trust_region or stages, not both")
-        stages = tuple(_mapping(st, f"{path}.stages[{i}]", tr_fields) for i, st in enumerate(raw_stages))
         checks = [("single", SingleFidelityOptions, single), ("trust_region", TrustRegionOptions, tr)]
-        checks += [(f"stages[{i}]", TrustRegionOptions, st) for i, st in enumerate(stages)]
         for name, cls_, vals in checks:
             try:
                 cls_.from_dict(vals)
@@ -502,6 +496,8 @@ class OptimizerSpec:
                     raise _err(f"{path}.{name}.{fld}", rest) from None
                 raise _err(f"{path}.{name}", msg) from None
         max_hf = None if d.get("max_hf") is None else _int(d["max_hf"], f"{path}.max_hf", 1)
+        if max_hf is not None and tr.get("max_hf") is not None and tr["max_hf"] != max_hf:
+            raise _err(f"{path}.max_hf", f"differs from {path}.trust_region.max_hf ({tr['max_hf']}); give one")
         sub = _mapping(d.get("subproblem"), f"{path}.subproblem", ("solver", "rounds", "shrink", "line_points"))
         sub.setdefault("solver", "batched")
         _str(sub["solver"], f"{path}.subproblem.solver", ("batched", "slsqp"))
@@ -514,21 +510,18 @@ class OptimizerSpec:
             if sh >= 1:
                 raise _err(f"{path}.subproblem.shrink", f"must be < 1; got {sh:g}")
             sub["shrink"] = sh
-        return cls(method, single, tr, stages, max_hf, sub)
+        return cls(method, single, tr, max_hf, sub)
 
     def single_options(self) -> SingleFidelityOptions:
         """:class:`SingleFidelityOptions` of this spec."""
         return SingleFidelityOptions.from_dict(self.single)
 
     def trust_region_options(self) -> TrustRegionOptions:
-        """:class:`TrustRegionOptions` of this spec (single stage)."""
-        return TrustRegionOptions.from_dict(self.trust_region)
-
-    def stage_options(self) -> list[TrustRegionOptions]:
-        """Options of every stage (the single ``trust_region`` stage when no stages are given)."""
-        if self.stages:
-            return [TrustRegionOptions.from_dict(dict(st)) for st in self.stages]
-        return [self.trust_region_options()]
+        """:class:`TrustRegionOptions` of this spec (``max_hf`` included)."""
+        tr = dict(self.trust_region)
+        if self.max_hf is not None:
+            tr["max_hf"] = self.max_hf
+        return TrustRegionOptions.from_dict(tr)
 
     def solver(self) -> Callable[..., Any]:
         """The subproblem solver."""
@@ -751,8 +744,7 @@ class StudySpec:
             "dfsm": ({"model": str(self.dfsm.model)} if self.dfsm.model is not None
                      else {"build": _build_dict(self.dfsm.build)}),
             "optimizer": {"method": self.optimizer.method, "single": dict(self.optimizer.single),
-                          "trust_region": dict(self.optimizer.trust_region),
-                          "stages": [dict(st) for st in self.optimizer.stages], "max_hf": self.optimizer.max_hf,
+                          "trust_region": dict(self.optimizer.trust_region), "max_hf": self.optimizer.max_hf,
                           "subproblem": dict(self.optimizer.subproblem)},
         }
         if self.ccd is not None:
@@ -850,101 +842,6 @@ def load_study(path: str | Path) -> StudySpec:
 
 
 # ----------------------------------------------------------------------------- staged MF driver
-def run_multifidelity_stages(problem: Problem, evaluator: Any, x0: Mapping[str, float] | None = None,
-                             stages: Sequence[TrustRegionOptions | Mapping] = (), *,
-                             max_hf: int | None = None, solver: Callable[..., Any] | None = None,
-                             callback: Callable[[Any, int], Any] | None = None) -> OptimizeResult:
-    """Multi-fidelity trust region in stages, each started from the previous stage's best point.
-
-    A typical use is two stages: ``gradient="zeroth"`` with a radius covering the box (the
-    additive constant correction moves straight to the corrected DFSM optimum for one or
-    two HF calls), then ``gradient="regression"`` with a local radius (probes around that
-    point give the first-order correction where it matters, instead of at ``x0``).
-
-    Parameters
-    ----------
-    problem : Problem
-        Single-objective problem.
-    evaluator : Evaluator
-        LF and HF evaluations; a stage's start point (the previous stage's best) is asked
-        for again, so the evaluator should cache it (:class:`ControllerEvaluator` does).
-    x0 : dict, optional
-        Initial point; default ``problem.x0``.
-    stages : sequence of TrustRegionOptions or dict
-        Options of each stage (one default stage when empty).
-    max_hf : int, optional
-        Budget of distinct HF points over all stages (a stage's ``max_hf`` is capped by
-        what is left).
-    solver : callable, optional
-        Subproblem solver (default :func:`~dfsm_core.optimize.trust_region.solve_subproblem`).
-    callback : callable, optional
-        ``callback(machine, stage_index)`` after every reply; ``True`` stops the stage.
-
-    Returns
-    -------
-    OptimizeResult
-        The best point of all stages (feasible first, then by objective) with the last
-        stage's status, ``n_hf`` and ``n_lf`` the distinct points over all stages (each
-        later stage's start counted once), ``nit`` and ``history`` concatenated, and one
-        message per stage. A stage needs ``1 + n`` HF points for its centre and probes
-        (``gradient="regression"``) before its first step: give it the budget for that.
-    """
-    import dataclasses as _dc
-
-    opts = [s if isinstance(s, TrustRegionOptions) else TrustRegionOptions.from_dict(dict(s)) for s in stages] \
-        or [TrustRegionOptions()]
-    x = dict(problem.x0 if x0 is None else x0)
-    n_hf = n_lf = nit = 0
-    history = []
-    messages = []
-    res = None
-    best = None
-    sign = problem.objective.sign
-
-    def rank(r: OptimizeResult) -> tuple:
-        if not math.isfinite(r.objective):
-            return (2, math.inf, math.inf)
-        return (0, 0.0, sign * r.objective) if r.feasible else (1, r.max_violation, sign * r.objective)
-
-    for k, o in enumerate(opts):
-        reuse = 1 if k > 0 else 0
-        if max_hf is not None:
-            left = max_hf - n_hf + reuse
-            if left < 1 + reuse:
-                break
-            o = _dc.replace(o, max_hf=min(o.max_hf or left, left))
-        cb = None if callback is None else (lambda m, k=k: callback(m, k))
-        import warnings as _w
-        with _w.catch_warnings():
-            _w.simplefilter("ignore")
-            r = run_multifidelity(problem, evaluator, x, options=o, callback=cb,
-                                  solver=solver or solve_subproblem)
-        for h in r.history:
-            history.append(_dc.replace(h, iteration=nit + h.iteration, n_lf=n_lf + h.n_lf - reuse,
-                                       n_hf=n_hf + h.n_hf - reuse, note=f"stage {k}: {h.note}"))
-        n_hf += r.n_hf - reuse
-        n_lf += r.n_lf - reuse
-        nit += r.nit
-        messages.append(f"stage {k} ({o.gradient}): {r.message}")
-        res = r
-        if best is None or rank(r) < rank(best):
-            best = r
-        if r.status == -1 or rank(r)[0] == 2:
-            break
-        lo, hi = problem.lower, problem.upper
-        x = {name: float(np.clip(best.x[name], a, b)) for name, a, b in zip(problem.variable_names, lo, hi)}
-    assert res is not None and best is not None
-    # the best point of all stages, with the last stage's status (a stage that could not
-    # afford its first request leaves the previous stages' best)
-    out = _dc.replace(best, n_hf=n_hf, n_lf=n_lf, nit=nit, history=history, message="; ".join(messages),
-                      status=res.status, success=bool(res.success and best.feasible))
-    if not out.success:
-        import warnings as _w
-        from .optimize.problem import OptimizeWarning
-        _w.warn(out.message, OptimizeWarning, stacklevel=2)
-    return out
-
-
 # ----------------------------------------------------------------------------- building
 class BuiltStudy(NamedTuple):
     """What :func:`build_study` returns: ``problem, evaluator, x0`` (unpacks as a 3-tuple)."""
@@ -1104,20 +1001,20 @@ def _solve(spec: StudySpec, problem: Problem, ev: Any, x0: Mapping[str, float], 
     if spec.fidelity == "high":
         return run_high(problem, rep, x0, method=opt.method, options=opt.single_options())
 
-    seen: dict[int, int] = {}
+    seen = {"n": 0}
 
-    def cb(machine, stage):
-        h = machine.history
-        if h and seen.get(stage) != len(h):
-            seen[stage] = len(h)
-            last = h[-1]
-            _emit(progress, "iteration", design=label, stage=stage, iteration=last.iteration, merit=last.merit,
+    def cb(machine):
+        h = machine._s["history"]
+        if h and seen["n"] != len(h):
+            seen["n"] = len(h)
+            last = IterationRecord.from_dict(h[-1])
+            _emit(progress, "iteration", design=label, iteration=last.iteration, merit=last.merit,
                   accepted=last.accepted, radius=last.new_radius, n_lf=machine.n_lf, n_hf=machine.n_hf,
                   note=last.note)
         return None
 
-    return run_multifidelity_stages(problem, rep, x0, opt.stage_options(), max_hf=opt.max_hf,
-                                    solver=opt.solver(), callback=cb)
+    return run_multifidelity(problem, rep, x0, options=opt.trust_region_options(), callback=cb,
+                             solver=opt.solver())
 
 
 def run_study(spec: StudySpec | Mapping, progress: Progress | None = None, *,

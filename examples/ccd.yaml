@@ -35,11 +35,8 @@ ccd:
     prior_weight: 0.01
     fit: {margin: 0.01}
 optimizer:
-  # two trust-region stages, each from the previous best point: a constant (zeroth-order)
-  # correction over the whole box moves to the corrected DFSM optimum for 1-2 HF calls, then
-  # a first-order correction with local probes finishes there
-  stages:
-    - {gradient: zeroth, initial_radius: 1.0, max_radius: 1.0, max_hf: 2}
-    - {gradient: regression, initial_radius: 0.25, fd_step: 0.05, fit_factor: 1.5}
-  max_hf: 7                  # distinct HF evaluations over both stages (x0 included)
+  # the first-order consistent trust region of examples/controller_mf.yaml for every weighted
+  # problem; each Pareto point says whether its run converged or stopped on max_hf
+  trust_region: {initial_radius: 0.25, fd_step: 0.02, radius_tol: 0.02, gtol: 0.001}
+  max_hf: 30                 # distinct HF evaluations per weighted problem (x0 included)
   subproblem: {solver: batched, rounds: 3}   # few, large LF batches

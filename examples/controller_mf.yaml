@@ -30,11 +30,11 @@ dfsm:
     at: x0
     fit: {margin: 0.01}
 optimizer:
-  # two trust-region stages, each from the previous best point: a constant (zeroth-order)
-  # correction over the whole box moves to the corrected DFSM optimum for 1-2 HF calls, then
-  # a first-order correction with local probes finishes there
-  stages:
-    - {gradient: zeroth, initial_radius: 1.0, max_radius: 1.0, max_hf: 2}
-    - {gradient: regression, initial_radius: 0.25, fd_step: 0.05, fit_factor: 1.5}
-  max_hf: 8                  # distinct HF evaluations over both stages (x0 included)
+  # one first-order consistent trust region: at every accepted centre the HF slope comes from
+  # forward differences of 2 % of each range (one batch of 4 HF points, one HF time on 4 hifi
+  # workers), the DFSM is corrected to match HF value and slope there (objective and
+  # overspeed constraint), and the run stops converged only on the criticality test at the
+  # minimum radius; reaching max_hf first is reported as "converged: no - HF budget of 40 reached"
+  trust_region: {initial_radius: 0.25, fd_step: 0.02, radius_tol: 0.02, gtol: 0.001}
+  max_hf: 40                 # distinct HF evaluations (x0 included): a safety budget
   subproblem: {solver: batched, rounds: 4}   # few, large LF batches

@@ -421,6 +421,9 @@ def run(
     for k, v in (opt.get("constraints") or {}).items():
         table.add_row(f"constraint {k}", _fmt(v))
     table.add_row("feasible", "yes" if opt.get("feasible") else "no")
+    table.add_row("converged", _converged_text(opt, spec))
+    if opt.get("at_bounds"):
+        table.add_row("at a bound", ", ".join(opt["at_bounds"]))
     table.add_row("HF / LF evaluations", f"{opt.get('n_hf')} / {opt.get('n_lf')}")
     table.add_row("HF rows (cached)", f"{len(rows)} ({cached})")
     table.add_row("iterations", str(opt.get("nit")))
@@ -429,7 +432,20 @@ def run(
 
     Console().print(table)
     print(f"optimum: {json.dumps(opt['x'])}")
+    print(f"converged: {_converged_text(opt, spec)}")
     print(f"objective: {opt.get('objective')}  status {opt.get('status')}: {opt.get('message')}")
+
+
+def _converged_text(opt: dict, spec) -> str:
+    """``yes``, or ``no - <reason>`` (a budget stop: ``no - HF budget of N reached``)."""
+    if opt.get("converged"):
+        return "yes"
+    msg = str(opt.get("message") or "")
+    if opt.get("status") == 5 and opt.get("fidelity") == "multi":
+        budget = getattr(spec.optimizer, "max_hf", None) or (spec.optimizer.trust_region or {}).get("max_hf")
+        return f"no - HF budget of {budget if budget is not None else opt.get('n_hf')} reached"
+    reason = msg[len("not converged: "):] if msg.startswith("not converged: ") else msg
+    return f"no - {reason}" if reason else "no"
 
 
 def _print_front(study_id: int, spec, front: dict, wall: float) -> None:
@@ -443,12 +459,17 @@ def _print_front(study_id: int, spec, front: dict, wall: float) -> None:
     pts = [p for p in front["points"] if p["on_front"]]
     table = Table(title=f"Pareto front of study {study_id} ({spec.name}): {len(pts)} of {len(front['points'])} "
                         f"points, {wall:.1f} s")
-    for col in [front["plant_variable"]] + [v.name for v in spec.variables] + names:
+    for col in [front["plant_variable"]] + [v.name for v in spec.variables] + names + ["converged"]:
         table.add_column(col, justify="right")
     for p in pts:
+        conv = p.get("converged")
         table.add_row(_fmt(p["design"]), *[_fmt(p["x"].get(v.name)) for v in spec.variables],
-                      *[_fmt(p["objectives"].get(n)) for n in names])
+                      *[_fmt(p["objectives"].get(n)) for n in names],
+                      "yes" if conv else ("?" if conv is None else "no"))
     Console().print(table)
+    for p in pts:
+        if p.get("converged") is False:
+            print(f"not converged: {p['label']}: {p.get('message')}")
     best = front.get("best_design_index")
     if best is not None:
         print(f"best design: {front['plant_variable']} = {front['designs'][best]}")

@@ -6,9 +6,10 @@ request, persist the state. A request is a :class:`~dfsm_core.optimize.trust_reg
 of kind ``"lf"`` / ``"hf"`` (evaluate points), ``"lf_subproblem"`` (solve a trust-region
 subproblem on the DFSM) or ``"done"``.
 
-- ``multi``: :class:`StagedTrustRegionDriver` (what ``dfsm_core.studies`` runs: stages of
-  :class:`~dfsm_core.optimize.TrustRegion` state machines, each from the previous best) or
-  :class:`TrustRegionDriver` (one machine).
+- ``multi``: :class:`TrustRegionDriver`, the :class:`~dfsm_core.optimize.TrustRegion`
+  state machine that ``dfsm_core.studies`` runs too (one first-order consistent method; a
+  refitted LF is announced with ``driver.machine.set_lf_version(v)`` between a ``tell`` and
+  the next ``ask``).
 - ``low`` / ``high``: :class:`SingleFidelityDriver` wraps the scipy-based
   :func:`~dfsm_core.optimize.drivers.run_single` (COBYQA, COBYLA, SLSQP), which is not an
   ask/tell machine, by *deterministic replay*: the state is the archive of evaluated points
@@ -46,7 +47,7 @@ from dfsm_core.optimize import (
 from dfsm_core.optimize.drivers import run_single
 from dfsm_core.optimize.problem import merit_value
 
-__all__ = ["Driver", "TrustRegionDriver", "StagedTrustRegionDriver", "SingleFidelityDriver", "make_driver",
+__all__ = ["Driver", "TrustRegionDriver", "SingleFidelityDriver", "make_driver",
            "driver_from_state"]
 
 
@@ -109,157 +110,7 @@ class TrustRegionDriver(Driver):
     def summary(self) -> dict:
         m = self.machine
         return {"iteration": m.iteration, "n_lf": m.n_lf, "n_hf": m.n_hf, "radius": m.radius,
-                "center": m.center}
-
-
-class StagedTrustRegionDriver(Driver):
-    """The multi-fidelity trust region in stages, as
-    :func:`dfsm_core.studies.run_multifidelity_stages` runs it: each stage a fresh
-    :class:`~dfsm_core.optimize.TrustRegion` started from the previous stage's best point, an
-    HF budget ``max_hf`` over all stages (a later stage's start point is asked for again and
-    counted once; it is a cache hit), histories concatenated with notes ``"stage k: ..."`` and
-    one message per stage. One stage without a budget is the plain trust region with those
-    labels. Request ids are ``stage * 10**6 + id`` of the stage's machine."""
-
-    kind = "staged_trust_region"
-    _ID = 10 ** 6
-
-    def __init__(self, state: Mapping):
-        self._s = copy.deepcopy(dict(state))
-        self.problem = Problem.from_dict(self._s["problem"])
-        self.machine = TrustRegion.from_state(self._s["machine"]) if self._s.get("machine") else None
-
-    @classmethod
-    def new(cls, problem: Problem, x0: Any, stages: Sequence[TrustRegionOptions | Mapping] = (),
-            max_hf: int | None = None) -> "StagedTrustRegionDriver":
-        opts = [o.to_dict() if isinstance(o, TrustRegionOptions) else TrustRegionOptions.from_dict(dict(o)).to_dict()
-                for o in stages] or [TrustRegionOptions().to_dict()]
-        u0 = problem.to_unit(problem.x0 if x0 is None else x0, "x0")
-        d = cls({"kind": cls.kind, "problem": problem.to_dict(), "stages": opts, "max_hf": max_hf, "k": 0,
-                 "x": problem.from_unit(u0), "machine": None, "n_hf": 0, "n_lf": 0, "nit": 0, "history": [],
-                 "messages": [], "last": None, "done": False})
-        d._start()
-        return d
-
-    @classmethod
-    def from_state(cls, state: Mapping) -> "StagedTrustRegionDriver":
-        return cls(state)
-
-    def _start(self) -> bool:
-        """Start stage ``k`` (False when the budget leaves no room: the run is done)."""
-        import dataclasses
-
-        s = self._s
-        k = s["k"]
-        o = TrustRegionOptions.from_dict(s["stages"][k])
-        reuse = 1 if k > 0 else 0
-        if s["max_hf"] is not None:
-            left = s["max_hf"] - s["n_hf"] + reuse
-            if left < 1 + reuse:
-                return False
-            o = dataclasses.replace(o, max_hf=min(o.max_hf or left, left))
-        self.machine = TrustRegion(self.problem, s["x"], o)
-        s["machine"] = self.machine.state_dict()
-        return True
-
-    def _finish_stage(self) -> None:
-        import dataclasses
-
-        s = self._s
-        k = s["k"]
-        r = self.machine.result()
-        reuse = 1 if k > 0 else 0
-        o = self.machine.options
-        for h in r.history:
-            s["history"].append(dataclasses.replace(h, iteration=s["nit"] + h.iteration, n_lf=s["n_lf"] + h.n_lf - reuse,
-                                                    n_hf=s["n_hf"] + h.n_hf - reuse,
-                                                    note=f"stage {k}: {h.note}").to_dict())
-        s["n_hf"] += r.n_hf - reuse
-        s["n_lf"] += r.n_lf - reuse
-        s["nit"] += r.nit
-        s["messages"].append(f"stage {k} ({o.gradient}): {r.message}")
-        s["last"] = {"k": k, "machine": self.machine.state_dict()}
-        stop = r.status == -1 or (not r.feasible and not np.all(np.isfinite(list(r.metrics.values()))))
-        lo, hi = self.problem.lower, self.problem.upper
-        s["x"] = {n: float(np.clip(r.x[n], a, b)) for n, a, b in zip(self.problem.variable_names, lo, hi)}
-        s["k"] = k + 1
-        if stop or s["k"] >= len(s["stages"]) or not self._start():
-            s["done"] = True
-            self.machine = None
-            s["machine"] = None
-
-    def ask(self) -> Request:
-        s = self._s
-        while not s["done"]:
-            req = self.machine.ask()
-            s["machine"] = self.machine.state_dict()
-            if req.kind != "done":
-                return Request(kind=req.kind, id=s["k"] * self._ID + req.id, points=req.points,
-                               unit_points=req.unit_points, subproblem=req.subproblem)
-            self._finish_stage()
-        return Request(kind="done", id=len(s["stages"]) * self._ID)
-
-    def tell(self, reply: Any, request_id: int) -> bool:
-        s = self._s
-        k, rid = divmod(int(request_id), self._ID)
-        if s["done"] or k != s["k"]:
-            if k < s["k"] or s["done"]:
-                return False  # an earlier stage's request: answered already
-            raise ValueError(f"request {request_id} belongs to stage {k}; the run is at stage {s['k']}")
-        ok = self.machine.tell(reply, rid)
-        s["machine"] = self.machine.state_dict()
-        return ok
-
-    def state_dict(self) -> dict:
-        if self.machine is not None:
-            self._s["machine"] = self.machine.state_dict()
-        return copy.deepcopy(self._s)
-
-    def _stage_result(self) -> OptimizeResult | None:
-        s = self._s
-        if self.machine is not None and not s["done"]:
-            return self.machine.result()
-        if s["last"] is not None:
-            return TrustRegion.from_state(s["last"]["machine"]).result()
-        return None
-
-    def result(self) -> OptimizeResult:
-        import dataclasses
-
-        s = self._s
-        res = self._stage_result()
-        if res is None:
-            raise RuntimeError("no stage has run")
-        if not s["done"]:
-            return res  # the best point so far (progress), stage-local counts
-        return dataclasses.replace(res, n_hf=s["n_hf"], n_lf=s["n_lf"], nit=s["nit"],
-                                   history=[IterationRecord.from_dict(h) for h in s["history"]],
-                                   message="; ".join(s["messages"]))
-
-    def history(self) -> list[IterationRecord]:
-        import dataclasses
-
-        s = self._s
-        out = [IterationRecord.from_dict(h) for h in s["history"]]
-        if self.machine is not None and not s["done"]:  # the running stage, labelled as it will be
-            k = s["k"]
-            reuse = 1 if k > 0 else 0
-            for h in self.machine.history:
-                out.append(dataclasses.replace(h, iteration=s["nit"] + h.iteration, n_lf=s["n_lf"] + h.n_lf - reuse,
-                                               n_hf=s["n_hf"] + h.n_hf - reuse, note=f"stage {k}: {h.note}"))
-        return out
-
-    def summary(self) -> dict:
-        s = self._s
-        out = {"stage": min(s["k"], len(s["stages"]) - 1), "stages": len(s["stages"])}
-        if self.machine is not None and not s["done"]:
-            m = self.machine
-            reuse = 1 if s["k"] > 0 else 0
-            out.update(iteration=s["nit"] + m.iteration, n_lf=s["n_lf"] + m.n_lf - (reuse if m.n_lf else 0),
-                       n_hf=s["n_hf"] + m.n_hf - (reuse if m.n_hf else 0), radius=m.radius, center=m.center)
-        else:
-            out.update(iteration=s["nit"], n_lf=s["n_lf"], n_hf=s["n_hf"])
-        return out
+                "center": m.center, "lf_version": m.lf_version}
 
 
 class _NeedPoints(Exception):
@@ -408,15 +259,10 @@ class SingleFidelityDriver(Driver):
 
 
 def make_driver(fidelity: str, problem: Problem, x0: Any, *, tr_options: TrustRegionOptions | None = None,
-                single_options: SingleFidelityOptions | None = None, method: str = "COBYQA",
-                stages: Sequence[TrustRegionOptions | Mapping] | None = None, max_hf: int | None = None) -> Driver:
-    """A fresh driver for a study of ``fidelity`` (``"multi"``, ``"low"`` or ``"high"``).
-
-    ``multi`` with ``stages`` (or ``max_hf``) is the staged trust region; without them the
-    plain :class:`TrustRegionDriver`."""
+                single_options: SingleFidelityOptions | None = None, method: str = "COBYQA") -> Driver:
+    """A fresh driver for a study of ``fidelity`` (``"multi"``, ``"low"`` or ``"high"``);
+    ``tr_options`` carries the HF budget ``max_hf`` of a ``multi`` study."""
     if fidelity == "multi":
-        if stages is not None or max_hf is not None:
-            return StagedTrustRegionDriver.new(problem, x0, list(stages or []), max_hf)
         return TrustRegionDriver.new(problem, x0, tr_options)
     return SingleFidelityDriver(problem, fidelity, x0, method, single_options)
 
@@ -428,8 +274,9 @@ def driver_from_state(state: Mapping) -> Driver:
         return TrustRegionDriver.from_state(state)
     if kind == SingleFidelityDriver.kind:
         return SingleFidelityDriver.from_state(state)
-    if kind == StagedTrustRegionDriver.kind:
-        return StagedTrustRegionDriver.from_state(state)
+    if kind == "staged_trust_region":
+        raise ValueError("driver state kind 'staged_trust_region' (the staged trust region, removed) cannot be "
+                         "resumed: start the study again")
     raise ValueError(f"unknown driver state kind {kind!r}")
 
 

@@ -99,7 +99,6 @@ class Plan:
     def __init__(self, *, fidelity: str, problem: Problem, x0: Mapping[str, float],
                  tr_options: TrustRegionOptions | None = None,
                  single_options: SingleFidelityOptions | None = None, method: str = "COBYQA",
-                 stages: Optional[Sequence[TrustRegionOptions]] = None, max_hf: Optional[int] = None,
                  solver: Optional[Callable[..., Any]] = None,
                  pareto: Optional[Mapping[str, Any]] = None, label: str = "") -> None:
         if fidelity not in ("low", "high", "multi"):
@@ -110,8 +109,6 @@ class Plan:
         self.tr_options = tr_options
         self.single_options = single_options
         self.method = method
-        self.stages = stages
-        self.max_hf = max_hf
         if solver is None:
             from dfsm_core.optimize import solve_subproblem as solver
         #: ``solver(subproblem, evaluate_low) -> SubproblemResult`` of the LF work.
@@ -122,8 +119,7 @@ class Plan:
     # ------------------------------------------------------------------ driver
     def new_driver(self) -> Driver:
         return make_driver(self.fidelity, self.problem, self.x0, tr_options=self.tr_options,
-                           single_options=self.single_options, method=self.method, stages=self.stages,
-                           max_hf=self.max_hf)
+                           single_options=self.single_options, method=self.method)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate_lf(self, points: list[dict]) -> list[EvalResult]:  # pragma: no cover - interface

@@ -670,7 +670,9 @@ def _ccd_reply(ctx: Context, study_id: int, me: str, snap: _Snapshot) -> dict:
         w = "-".join(f"{v:g}" for v in (p.weights or {}).values())
         points.append({"label": f"{pv}={p.design:g} w={w} #{k}", "x": {**p.x, pv: p.design},
                        "objectives": dict(p.objectives), "feasible": p.feasible, "weights": p.weights,
-                       "design": p.design, "design_index": p.design_index, "on_front": id(p) in on})
+                       "design": p.design, "design_index": p.design_index, "on_front": id(p) in on,
+                       "converged": p.converged,
+                       "message": p.result.message if p.result is not None else None})
     return {"points": points, "designs": list(res.designs), "contributions": {str(k): v for k, v in
                                                                               res.contributions.items()},
             "best_design_index": res.best_design_index, "plant_variable": pv,

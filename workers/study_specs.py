@@ -105,11 +105,8 @@ def plan_from_spec(spec: Mapping[str, Any], model_path: str | Path | None = None
     except (StudyError, ValueError) as exc:
         raise PlanBuildError(str(exc)) from None
     opt = s.optimizer
-    # the drivers dfsm_core.studies.run_study uses: staged trust region (stages, max_hf) and the
-    # spec's subproblem solver (older specs without them: one stage, the engine's solver)
-    stages = opt.stage_options() if hasattr(opt, "stage_options") else [opt.trust_region_options()]
-    solver = opt.solver() if hasattr(opt, "solver") else None
+    # the driver dfsm_core.studies.run_study uses: the trust region with the spec's options
+    # (max_hf included) and subproblem solver
     return ControllerPlan(evaluator, fidelity=s.fidelity, problem=problem, x0=x0,
                           tr_options=opt.trust_region_options(), single_options=opt.single_options(),
-                          method=opt.method, stages=stages, max_hf=getattr(opt, "max_hf", None), solver=solver,
-                          label=s.name)
+                          method=opt.method, solver=opt.solver(), label=s.name)

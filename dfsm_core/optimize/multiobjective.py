@@ -179,6 +179,9 @@ class ParetoPoint:
         Index of ``design`` in the list of designs.
     result : OptimizeResult, optional
         The driver's result.
+    converged : bool, optional
+        Whether the driver converged on this point (``False``: stopped on a budget; see
+        ``result.message``); ``None`` when unknown.
     """
 
     x: dict[str, float]
@@ -188,13 +191,14 @@ class ParetoPoint:
     design: Any = None
     design_index: int | None = None
     result: OptimizeResult | None = field(default=None, repr=False)
+    converged: bool | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready form (without the full result)."""
         return {"x": dict(self.x), "objectives": {k: (v if math.isfinite(v) else None)
                                                   for k, v in self.objectives.items()},
                 "feasible": self.feasible, "weights": None if self.weights is None else dict(self.weights),
-                "design": self.design, "design_index": self.design_index}
+                "design": self.design, "design_index": self.design_index, "converged": self.converged}
 
 
 @dataclass
@@ -267,7 +271,8 @@ def _point(problem: Problem, res: OptimizeResult, weights: dict[str, float] | No
             vals[o.name] = float(o.value(res.metrics))
         except KeyError:
             vals[o.name] = float("nan")
-    return ParetoPoint(x=dict(res.x), objectives=vals, feasible=bool(res.feasible), weights=weights, result=res)
+    return ParetoPoint(x=dict(res.x), objectives=vals, feasible=bool(res.feasible), weights=weights, result=res,
+                       converged=bool(getattr(res, "converged", res.success)))
 
 
 def weighted_sum_sweep(problem: Problem, solve: Callable[[Problem], OptimizeResult],

@@ -173,8 +173,11 @@ class OptimumPublic(BaseModel):
     feasible: bool
     max_violation: Optional[float] = None
     success: bool = Field(description="Converged and feasible.")
+    converged: bool = Field(False, description="The optimizer stopped on its convergence test; false after a "
+                                               "budget (max_hf), iteration limit, failure or cancellation.")
+    at_bounds: list[str] = Field(default_factory=list, description="Names of the variables of x at a bound.")
     status: int
-    message: str
+    message: str = Field(description="Why it stopped (a budget stop starts with 'not converged:').")
     n_lf: int
     n_hf: int
     nit: int

@@ -5,6 +5,7 @@ import copy
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dfsm_core.optimize import OptimizeResult
@@ -186,11 +187,13 @@ def test_build_study_returns_problem_evaluator_x0(template):
     assert ev.model is None and len(ev.load_cases) == 1
 
 
-@pytest.mark.filterwarnings("ignore::dfsm_core.optimize.problem.OptimizeWarning")
-def test_staged_multifidelity_counts_distinct_points_and_keeps_the_best():
-    from dfsm_core.optimize import Constraint, FunctionEvaluator, Objective, Problem, TrustRegionOptions, Variable
+def test_multifidelity_study_solver_converges_and_reports_it():
+    """The study path (batched subproblem solver, one first-order consistent trust region)
+    reaches the HF optimum, counts distinct HF points and says it converged; a budget stop
+    says it did not, with the reason."""
+    from dfsm_core.optimize import (Constraint, FunctionEvaluator, Objective, Problem, TrustRegionOptions, Variable,
+                                    run_multifidelity)
     from dfsm_core.optimize.evaluators import solve_subproblem_batched
-    from dfsm_core.studies import run_multifidelity_stages
 
     problem = Problem((Variable("a", 0.0, 1.0, 0.9), Variable("b", 0.0, 1.0, 0.9)), (Objective("f", scale=1.0),),
                       (Constraint("g", upper=1.5),))
@@ -201,19 +204,34 @@ def test_staged_multifidelity_counts_distinct_points_and_keeps_the_best():
     def low(p):  # biased and with a shifted optimum
         return {"f": 1.2 * (p["a"] - 0.35) ** 2 + 2 * (p["b"] - 0.25) ** 2 + 0.05, "g": p["a"] + p["b"]}
 
+    # the HF optimum: grad = 0 -> 2(a - 0.3) + 0.1 b = 0, 4(b - 0.2) + 0.1 a = 0
+    a_star, b_star = np.linalg.solve([[2.0, 0.1], [0.1, 4.0]], [0.6, 0.8])
     ev = FunctionEvaluator(low=low, high=high)
-    stages = [TrustRegionOptions(gradient="zeroth", initial_radius=1.0, max_radius=1.0, max_hf=2),
-              TrustRegionOptions(gradient="regression", initial_radius=0.25, fd_step=0.05)]
-    res = run_multifidelity_stages(problem, ev, None, stages, max_hf=8,
-                                   solver=lambda s, f: solve_subproblem_batched(s, f, rounds=3))
+    opts = TrustRegionOptions(fd_step=1e-6, lf_fd_step=1e-6, radius_tol=1e-4, initial_radius=0.25)
+    res = run_multifidelity(problem, ev, None, options=opts,
+                            solver=lambda s, f: solve_subproblem_batched(s, f, rounds=3))
     distinct = {tuple(round(v, 12) for v in p.values()) for p in ev.calls["high"]}
-    assert res.n_hf == len(distinct) <= 8
-    assert res.fun < high(problem.x0)["f"] and res.feasible
-    assert res.objective == pytest.approx(min(high(p)["f"] for p in ev.calls["high"] if high(p)["g"] <= 1.5))
-    assert "stage 0 (zeroth)" in res.message and "stage 1 (regression)" in res.message
-    # a budget too small for the second stage's centre and probes leaves stage 0's best
+    assert res.n_hf == len(distinct)
+    assert res.converged and res.success and res.feasible, res.message
+    assert res.x["a"] == pytest.approx(a_star, abs=1e-3) and res.x["b"] == pytest.approx(b_star, abs=1e-3)
+    assert res.at_bounds == []
     ev2 = FunctionEvaluator(low=low, high=high)
-    res2 = run_multifidelity_stages(problem, ev2, None, stages, max_hf=3,
-                                    solver=lambda s, f: solve_subproblem_batched(s, f, rounds=2))
-    assert math.isfinite(res2.objective) and res2.n_hf <= 3
-    assert res2.objective <= high(problem.x0)["f"]
+    with pytest.warns(UserWarning, match="not converged: HF budget of 4 reached"):
+        res2 = run_multifidelity(problem, ev2, None, options=TrustRegionOptions(fd_step=1e-6, max_hf=4),
+                                 solver=lambda s, f: solve_subproblem_batched(s, f, rounds=2))
+    assert not res2.converged and res2.status == 5 and res2.n_hf <= 4
+    assert math.isfinite(res2.objective) and res2.objective <= high(problem.x0)["f"]
+
+
+def test_optimizer_spec_stages_removed_and_max_hf_is_the_trust_region_budget():
+    from dfsm_core.studies import OptimizerSpec, StudySpecError
+
+    with pytest.raises(StudySpecError, match=r"optimizer.stages: was removed"):
+        OptimizerSpec.parse({"stages": [{"gradient": "fd"}]}, "optimizer")
+    with pytest.raises(StudySpecError, match=r"optimizer.trust_region.gradient"):
+        OptimizerSpec.parse({"trust_region": {"gradient": "zeroth"}}, "optimizer")
+    with pytest.raises(StudySpecError, match=r"optimizer.max_hf: differs"):
+        OptimizerSpec.parse({"max_hf": 5, "trust_region": {"max_hf": 6}}, "optimizer")
+    o = OptimizerSpec.parse({"max_hf": 12, "trust_region": {"fd_step": 0.03}}, "optimizer")
+    tr = o.trust_region_options()
+    assert tr.max_hf == 12 and tr.fd_step == 0.03 and tr.gradient == "fd"
