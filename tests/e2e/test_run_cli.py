@@ -71,6 +71,8 @@ def test_dfsm_run_finishes_and_prints_the_optimum(tmp_path, study_file):
     assert 0.1 <= x["omega_pc"] <= 0.3 and 0.6 <= x["zeta_pc"] <= 3.0
     assert float(lines["objective"].split()[0]) > 0
     assert "optimum of study 1" in out.stdout and "feasible" in out.stdout
+    # max_iter: 2 stops the trust region before its convergence test, and the output says so
+    assert "converged: no - iteration limit max_iter=2 reached" in out.stdout, out.stdout
 
     # the same study again: every HF evaluation comes from the database, same optimum
     again = _dfsm(["run", study_file.name, "--json"], tmp_path)
@@ -79,6 +81,17 @@ def test_dfsm_run_finishes_and_prints_the_optimum(tmp_path, study_file):
     assert res["status"] == "done" and res["study_id"] == 2
     assert res["hf_rows"] >= 1 and res["hf_rows_cached"] == res["hf_rows"]
     assert res["optimum"]["x"] == x
+    assert res["optimum"]["converged"] is False and isinstance(res["optimum"]["at_bounds"], list)
+
+    # an HF budget: the centre and its 2 FD points fit, the first candidate does not
+    import yaml
+
+    spec = yaml.safe_load(study_file.read_text())
+    spec["optimizer"] = {"trust_region": {"lf_maxiter": 4, "lf_fd_scheme": "forward"}, "max_hf": 3}
+    (tmp_path / "budget.yaml").write_text(yaml.safe_dump(spec))
+    budget = _dfsm(["run", "budget.yaml"], tmp_path)
+    assert budget.returncode == 0, budget.stdout + budget.stderr
+    assert "converged: no - HF budget of 3 reached" in budget.stdout, budget.stdout
 
 
 def test_dfsm_run_refuses_a_bad_spec_naming_the_field(tmp_path):

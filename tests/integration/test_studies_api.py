@@ -94,6 +94,10 @@ def test_multifidelity_study_runs_to_the_library_optimum(client, make_team, refe
     opt = opt.json()
     assert opt["study_id"] == sid and opt["feasible"] is True and opt["fidelity"] == "multi"
     assert_same_optimum(opt, reference)
+    # max_iter=2 stops the run before its convergence test: the optimum says so
+    assert opt["converged"] is False and reference.converged is False and opt["success"] is False
+    assert opt["message"].startswith("not converged: iteration limit max_iter=2"), opt["message"]
+    assert opt["at_bounds"] == reference.at_bounds
 
     # iteration history: the trust region's records, pollable with ?after=
     its = client.get(f"/v1/studies/{sid}/iterations", headers=h).json()
