@@ -29,17 +29,36 @@ points with both fidelities within ``fit_factor * r`` enter a least-squares line
 model-improvement points ``c +- r e_i`` are added along the missing directions. Old
 points are reused, at the price of a slope error ``O(r |e''|)``.
 
-Why ``"fd"`` is the default (measured; ``tests/unit/test_optimize_mf_known_answers.py``
-and ``python -m benchmarks.multifidelity``): on the analytic known-answer pairs the
-regression set reuses the previous centre and its probes after short steps but, being
-accurate only to the scale of the radius, it needs the criticality step's radius
-reductions, each with new model-improvement points, before it can certify a stationary
-point; FD certifies it at the first centre where it holds (the slope does not depend on
-the radius, so the criticality step costs no HF evaluation). On the DEL problem the
-regression slope over points one radius apart is the stale-secant failure of issue #9
-(the corrected gradient can have the wrong sign), and near the optimum its
-model-improvement points come as one batch per radius reduction anyway. The figures are
-in the README's benchmark table and in ``benchmarks/multifidelity.py``.
+Why ``"fd"`` is the default (measured)
+-------------------------------------
+Distinct HF evaluations to converge (all to ``|x - x*| <= 1e-3`` scaled) on the known-answer
+pairs of ``tests/unit/test_optimize_mf_known_answers.py`` (``fd_step=1e-6``,
+``radius_tol=1e-4``), against HF-only COBYQA run to a final radius of 1e-6:
+
+================  =========  ==========  ===============  ================  ======
+pair              fd + sr1   fd, none    regression+sr1   regression, none  COBYQA
+================  =========  ==========  ===============  ================  ======
+circle (constr.)  9          21          41               36                31
+offset + bias     20         44          62               60                41
+Rosenbrock        41         70          212              110               159
+wrong-sign LF     25         15          41               33                30
+sharp wrong-sign  36         29          56               44                30
+================  =========  ==========  ===============  ================  ======
+
+The regression set reuses old points, but it is accurate only to the scale of its radius,
+so it needs the criticality step's radius reductions, each with a batch of new
+model-improvement points, before it can certify a stationary point, and with a large
+radius its slope is the stale secant of issue #9 (on the DEL problem: the wrong sign).
+FD certifies stationarity at the first centre where it holds: its slope does not depend
+on the radius, so the criticality step costs no HF evaluation. The price is ``n`` HF
+points per accepted centre (one HF batch, so one HF time with ``n`` hifi workers).
+
+``hessian="sr1"`` (default) adds a symmetric-rank-one estimate ``B`` of the curvature of
+every correction, updated from the slopes at consecutive centres (the model stays
+first-order consistent; only its curvature changes). It halves the HF count where the
+correction's curvature is steady (LF = scaled HF plus a smooth bias, the usual DFSM case)
+and costs up to 1.7x where it changes quickly (the wrong-sign pairs: a secant curvature
+over a long step is stale); ``hessian="none"`` keeps the LF curvature only.
 
 Subproblem, ratio test, radius
 ------------------------------
@@ -156,9 +175,6 @@ DUP_TOL = 1e-10
 POISE = 0.5
 #: Value added to the LF centre values where an LF evaluation fails inside the subproblem.
 LF_FAIL_PENALTY = 1.0e6
-#: A rejected step restarts the SR1 curvature of every correction (stale curvature is the
-#: first suspect when the corrected model mispredicts).
-RESET_CURVATURE_ON_REJECT = False
 #: The radius is "at its floor" within this relative tolerance.
 _FLOOR_RTOL = 1e-12
 
@@ -323,7 +339,7 @@ def criticality(center: np.ndarray, values: np.ndarray, slopes: np.ndarray, pena
     c = np.asarray(center, dtype=float)
     v = np.asarray(values, dtype=float)
     G = np.asarray(slopes, dtype=float).reshape(v.size, c.size)
-    n, m = c.size, v.size - 1
+    m = v.size - 1
     lo = np.maximum(-1.0, -c)
     hi = np.minimum(1.0, 1.0 - c)
     base = penalty * float(np.sum(np.maximum(v[1:], 0.0)))
@@ -1239,9 +1255,6 @@ class TrustRegion:
                      actual=actual, new_radius=new_r, note=note)
         s["radius"] = new_r
         s["candidate"] = None
-        if not accepted and s["curvature"] is not None and RESET_CURVATURE_ON_REJECT:
-            q = s["curvature"]
-            q["B"] = [[[0.0 for _ in row] for row in mat] for mat in q["B"]]
         if not accepted and self._at_floor(radius):
             why = "HF evaluation failed" if e["hf_reason"] is not None else \
                 f"HF merit {'rose' if (actual or 0.0) <= 0 else 'fell too little'} (ratio {ratio:.3g})"

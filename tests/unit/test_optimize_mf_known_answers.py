@@ -333,3 +333,14 @@ def test_lf_model_that_changes_between_iterations():
     res = tr.result()
     assert res.converged, res.message
     assert _scaled_error(problem, res.x, x_star) <= 1e-3
+
+
+@pytest.mark.parametrize("gradient,hessian", [("regression", "sr1"), ("fd", "none")])
+def test_the_other_slope_and_curvature_options_converge_too(gradient, hessian):
+    """``gradient="regression"`` (interpolation set poised relative to the radius) and
+    ``hessian="none"`` reach x* as well; they are not the defaults because they need more HF
+    evaluations on these pairs (module docstring of ``trust_region``)."""
+    import dataclasses
+
+    res, _ = _run_mf(CIRCLE, _circle_lf, _circle_hf, dataclasses.replace(EXACT, gradient=gradient, hessian=hessian))
+    assert res.converged and _scaled_error(CIRCLE, res.x, CIRCLE_X) <= 1e-3, res.message
