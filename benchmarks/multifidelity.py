@@ -43,7 +43,7 @@ import math
 import sys
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 
 from benchmarks._common import add_fit_options, fit_options
@@ -132,6 +132,9 @@ def _run_start(k: int) -> dict:
     t1 = time.perf_counter()
     r_mf = _mf(mf_ev, x0)
     mf_s = time.perf_counter() - t1
+    print(f"start {k}: LF-only {r_lf.n_lf} LF calls ({r_lf.message}); MF {r_mf.n_hf} HF + {r_mf.n_lf} LF calls in "
+          f"{mf_s:.0f} s, DEL_t,HF {r_mf.metrics['del_t']:.6g}, overspeed {r_mf.metrics['overspeed_ratio']:.3f}, "
+          f"converged {r_mf.converged}: {r_mf.message}", flush=True)
     # HF only
     hf_ev = fit_ev.replace(cache=InMemoryCache())
     t2 = time.perf_counter()
@@ -192,11 +195,24 @@ def main(argv=None) -> dict:
     hf_options = SingleFidelityOptions.from_dict({**HF_OPTIONS.to_dict(), "max_evals": args.hf_max_evals})
     _CTX.update(problem=problem, cases=cases, model=model, fit_ev=fit_ev, hf_options=hf_options)
     starts = [int(s) for s in args.starts.split(",")]
+    runs = []
+
+    def done(r):  # each start's figures as soon as they exist (one JSON line per start)
+        runs.append(r)
+        print(f"start {r['start']} done in {r['wall_s']:.0f} s: " + json.dumps(
+            {"mf": {k: r["mf"][k] for k in ("n_hf", "hf_batches", "converged", "del_t_hf", "feasible_hf",
+                                            "message")},
+             "hf": {k: r["hf"][k] for k in ("n_hf", "converged", "del_t_hf", "feasible_hf")},
+             "lf": {k: r["lf"][k] for k in ("n_lf", "del_t_hf", "feasible_hf")}}), flush=True)
+
     if args.jobs > 1:
         with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
-            runs = list(pool.map(_run_start, starts))
+            for fut in as_completed([pool.submit(_run_start, k) for k in starts]):
+                done(fut.result())
     else:
-        runs = [_run_start(k) for k in starts]
+        for k in starts:
+            done(_run_start(k))
+    runs.sort(key=lambda r: r["start"])
 
     feas_hf = [r["hf"]["del_t_hf"] for r in runs if r["hf"]["feasible_hf"]]
     ref = min(feas_hf) if feas_hf else math.nan

@@ -1002,6 +1002,9 @@ class TrustRegion:
                     self._finish(7, f"not converged: {label}-fidelity evaluation failed at the centre: "
                                     f"{e[f'{fid}_reason']}")
                 return self._done_request()
+        if s["iteration"] >= o.max_iter:  # before the next centre's probes: they would not be used
+            self._finish(4, f"not converged: iteration limit max_iter={o.max_iter} reached")
+            return self._done_request()
         while True:
             need = [c] + [i for i in self._select_probes() if i != c]
             lf_missing = [i for i in need if self._state_of(s["archive"][i], "lf") == "none"]
@@ -1027,9 +1030,6 @@ class TrustRegion:
                 return self._done_request()
             # criticality step: the model is stationary; check it at the smallest radius
             s["radius"] = o.radius_tol if o.gradient == "fd" else max(o.radius_tol, o.shrink * float(s["radius"]))
-        if s["iteration"] >= o.max_iter:
-            self._finish(4, f"not converged: iteration limit max_iter={o.max_iter} reached")
-            return self._done_request()
         return self._make_request("lf_subproblem", subproblem=self._subproblem())
 
     def _update_curvature(self, c: int, e1: np.ndarray) -> None:

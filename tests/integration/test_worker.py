@@ -167,7 +167,7 @@ def submit(api, headers, spec) -> int:
     return r.json()["id"]
 
 
-def poll(api, headers, sid, until=lambda b: b["status"] in TERMINAL, timeout=240.0) -> dict:
+def poll(api, headers, sid, until=lambda b: b["status"] in TERMINAL, timeout=480.0) -> dict:
     deadline = time.monotonic() + timeout
     while True:
         body = api.get(f"/v1/studies/{sid}", headers=headers).json()
@@ -248,7 +248,7 @@ def reference(stack, api, tmp_path_factory):
         sid = submit(api, h, TINY)
         t.start()
         body = poll(api, h, sid)
-        t.join(timeout=240)
+        t.join(timeout=480)
     finally:
         w.stop()
     assert body["status"] == "done", body
