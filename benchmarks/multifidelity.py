@@ -15,7 +15,7 @@ evaluation of ``x_init``). Then, from each of the three fixed starts
 (inside the bounds [0.1, 0.6, -40, 0] .. [0.3, 3.0, 0, 0.4]), three methods run, each with
 its own HF cache so that HF calls are counted per run:
 
-- LF only: COBYQA on DFSM + FastRosco, its optimum then evaluated in HF;
+- LF only: COBYQA on DFSM + FastRosco (final radius 1e-2), its optimum then evaluated in HF;
 - MF: the first-order consistent multi-fidelity trust region of
   :mod:`dfsm_core.optimize.trust_region` (options ``MF_OPTIONS``, batched subproblem solver);
 - HF only: COBYQA on the reference plant + ROSCO with tight tolerances (``HF_OPTIONS``:
@@ -73,7 +73,7 @@ MF_OPTIONS = TrustRegionOptions(initial_radius=0.25, fd_step=0.02, radius_tol=0.
 SOLVER_ROUNDS = 4
 #: HF-only and LF-only COBYQA: tight final radius, a budget it should not reach.
 HF_OPTIONS = SingleFidelityOptions(max_evals=250, initial_radius=0.2, radius_tol=1e-3)
-LF_OPTIONS = SingleFidelityOptions(max_evals=400, initial_radius=0.2, radius_tol=1e-3)
+LF_OPTIONS = SingleFidelityOptions(max_evals=400, initial_radius=0.2, radius_tol=1e-2)
 ROUNDOFF = 1e-12
 
 _CTX: dict = {}
@@ -125,21 +125,29 @@ def _run_start(k: int) -> dict:
     # the MF evaluator keeps the DFSM's training runs (the HF evaluation of x_init) in its cache;
     # HF calls are counted by the trust region (distinct points asked for), not by cache misses
     mf_ev = fit_ev.replace(model=model)
-    # LF only
-    lf_ev = mf_ev.replace(cache=InMemoryCache())
-    r_lf = run_low(problem, lf_ev, x0, options=LF_OPTIONS)
-    # MF
+    # MF first (the figures that matter most are printed as soon as they exist)
     t1 = time.perf_counter()
     r_mf = _mf(mf_ev, x0)
     mf_s = time.perf_counter() - t1
-    print(f"start {k}: LF-only {r_lf.n_lf} LF calls ({r_lf.message}); MF {r_mf.n_hf} HF + {r_mf.n_lf} LF calls in "
-          f"{mf_s:.0f} s, DEL_t,HF {r_mf.metrics['del_t']:.6g}, overspeed {r_mf.metrics['overspeed_ratio']:.3f}, "
-          f"converged {r_mf.converged}: {r_mf.message}", flush=True)
+    print(f"start {k}: MF {r_mf.n_hf} HF + {r_mf.n_lf} LF calls in {mf_s:.0f} s, DEL_t,HF "
+          f"{r_mf.metrics['del_t']:.6g}, overspeed {r_mf.metrics['overspeed_ratio']:.3f}, converged "
+          f"{r_mf.converged}: {r_mf.message}; x = {_fmt_x(r_mf.x)}", flush=True)
+    if k == 0:  # round-off: the same MF run with LF values perturbed by 1e-12 (HF cache shared)
+        r_p = _mf(_PerturbedLF(mf_ev, ROUNDOFF), x0)
+        out["mf_perturbed"] = {"x": r_p.x, "n_hf": r_p.n_hf, "converged": r_p.converged,
+                               "del_t_hf": r_p.metrics["del_t"], "message": r_p.message}
+        print(f"start 0: MF with LF x (1 + {ROUNDOFF:g}): DEL_t,HF {r_p.metrics['del_t']:.6g}, {r_p.n_hf} HF calls",
+              flush=True)
     # HF only
     hf_ev = fit_ev.replace(cache=InMemoryCache())
     t2 = time.perf_counter()
     r_hf = run_high(problem, hf_ev, x0, options=_CTX["hf_options"])
     hf_s = time.perf_counter() - t2
+    print(f"start {k}: HF-only {r_hf.n_hf} HF calls in {hf_s:.0f} s, DEL_t,HF {r_hf.metrics['del_t']:.6g}, "
+          f"feasible {r_hf.feasible}: {r_hf.message}", flush=True)
+    # LF only
+    lf_ev = mf_ev.replace(cache=InMemoryCache())
+    r_lf = run_low(problem, lf_ev, x0, options=LF_OPTIONS)
     # HF at the LF optimum (the MF and HF results are HF values already)
     ver = fit_ev.replace(cache=InMemoryCache())
     at_lf = ver.evaluate([dict(r_lf.x)], "high")[0].metrics
@@ -158,10 +166,6 @@ def _run_start(k: int) -> dict:
             "wall_s": round(hf_s, 1)},
         t_hf_point_s=round(hf_ev.stats()["high"]["per_point_s"], 3),
     )
-    if k == 0:  # round-off: the same MF run with LF values perturbed by 1e-12 (HF cache shared)
-        r_p = _mf(_PerturbedLF(mf_ev, ROUNDOFF), x0)
-        out["mf_perturbed"] = {"x": r_p.x, "n_hf": r_p.n_hf, "converged": r_p.converged,
-                               "del_t_hf": r_p.metrics["del_t"], "message": r_p.message}
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     return out
 
