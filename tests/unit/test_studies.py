@@ -224,14 +224,20 @@ def test_multifidelity_study_solver_converges_and_reports_it():
 
 
 def test_optimizer_spec_stages_removed_and_max_hf_is_the_trust_region_budget():
-    from dfsm_core.studies import OptimizerSpec, StudySpecError
+    from dfsm_core.studies import StudySpec, StudySpecError
+
+    base = {"name": "t", "fidelity": "multi", "objectives": ["del_t"],
+            "variables": [{"name": "omega_pc", "lower": 0.1, "upper": 0.3, "x0": 0.18}],
+            "load_cases": {"mean_winds": [14.0], "seeds": 1, "duration": 150.0, "transient": 50.0}}
+
+    def parse(opt):
+        return StudySpec.from_dict({**base, "optimizer": opt}).optimizer
 
     with pytest.raises(StudySpecError, match=r"optimizer.stages: was removed"):
-        OptimizerSpec.parse({"stages": [{"gradient": "fd"}]}, "optimizer")
-    with pytest.raises(StudySpecError, match=r"optimizer.trust_region.gradient"):
-        OptimizerSpec.parse({"trust_region": {"gradient": "zeroth"}}, "optimizer")
+        parse({"stages": [{"gradient": "fd"}]})
+    with pytest.raises(StudySpecError, match=r"optimizer.trust_region.gradient: 'zeroth' was removed"):
+        parse({"trust_region": {"gradient": "zeroth"}})
     with pytest.raises(StudySpecError, match=r"optimizer.max_hf: differs"):
-        OptimizerSpec.parse({"max_hf": 5, "trust_region": {"max_hf": 6}}, "optimizer")
-    o = OptimizerSpec.parse({"max_hf": 12, "trust_region": {"fd_step": 0.03}}, "optimizer")
-    tr = o.trust_region_options()
-    assert tr.max_hf == 12 and tr.fd_step == 0.03 and tr.gradient == "fd"
+        parse({"max_hf": 5, "trust_region": {"max_hf": 6}})
+    tr = parse({"max_hf": 12, "trust_region": {"fd_step": 0.03}}).trust_region_options()
+    assert tr.max_hf == 12 and tr.fd_step == 0.03 and tr.gradient == "fd" and tr.hessian == "sr1"
