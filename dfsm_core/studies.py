@@ -55,9 +55,8 @@ Specification (YAML; every section but ``variables`` optional, defaults shown)::
     optimizer:
       method: COBYQA            # single-fidelity method (low / high)
       single: {}                # SingleFidelityOptions fields
-      trust_region: {}          # TrustRegionOptions fields (multi, one stage), or
-      stages: []                # a list of them, each stage from the previous best point
-      max_hf: null              # budget of distinct HF points over the stages
+      trust_region: {}          # TrustRegionOptions fields (multi): gradient fd, fd_step, gtol, ...
+      max_hf: null              # budget of distinct HF points (reaching it: converged false)
       subproblem: {solver: batched}   # batched (rounds, shrink, line_points) | slsqp
     ccd:                        # kind: ccd only
       plant_variable: column_spacing
@@ -71,11 +70,8 @@ Relative paths are resolved against the folder of the spec file (``base_dir``).
 """
 from __future__ import annotations
 
-import math
 import time
-from typing import Any, Callable, Mapping, NamedTuple, Sequence
-
-import numpy as np
+from typing import Any, Callable, Mapping, NamedTuple
 
 from ._validation import DFSMError
 from .dfsm import DFSM
@@ -85,8 +81,7 @@ from .optimize.cache import EvaluationCache
 from .optimize.drivers import run_high, run_low, run_multifidelity
 from .optimize.evaluators import ControllerEvaluator
 from .optimize.multiobjective import CCDResult, nested_ccd
-from .optimize.problem import OptimizeResult, Problem
-from .optimize.trust_region import TrustRegionOptions, solve_subproblem
+from .optimize.problem import IterationRecord, OptimizeResult, Problem
 from .study_spec import (  # the spec model (re-exported: ``dfsm_core.studies`` import paths keep working)
     KINDS,
     STUDY_FIDELITIES,
@@ -132,7 +127,6 @@ __all__ = [
     "build_study",
     "run_study",
     "fit_dfsm_at",
-    "run_multifidelity_stages",
 ]
 
 Progress = Callable[[str, dict], Any]
@@ -143,101 +137,6 @@ class StudyError(DFSMError):
 
 
 # ----------------------------------------------------------------------------- staged MF driver
-def run_multifidelity_stages(problem: Problem, evaluator: Any, x0: Mapping[str, float] | None = None,
-                             stages: Sequence[TrustRegionOptions | Mapping] = (), *,
-                             max_hf: int | None = None, solver: Callable[..., Any] | None = None,
-                             callback: Callable[[Any, int], Any] | None = None) -> OptimizeResult:
-    """Multi-fidelity trust region in stages, each started from the previous stage's best point.
-
-    A typical use is two stages: ``gradient="zeroth"`` with a radius covering the box (the
-    additive constant correction moves straight to the corrected DFSM optimum for one or
-    two HF calls), then ``gradient="regression"`` with a local radius (probes around that
-    point give the first-order correction where it matters, instead of at ``x0``).
-
-    Parameters
-    ----------
-    problem : Problem
-        Single-objective problem.
-    evaluator : Evaluator
-        LF and HF evaluations; a stage's start point (the previous stage's best) is asked
-        for again, so the evaluator should cache it (:class:`ControllerEvaluator` does).
-    x0 : dict, optional
-        Initial point; default ``problem.x0``.
-    stages : sequence of TrustRegionOptions or dict
-        Options of each stage (one default stage when empty).
-    max_hf : int, optional
-        Budget of distinct HF points over all stages (a stage's ``max_hf`` is capped by
-        what is left).
-    solver : callable, optional
-        Subproblem solver (default :func:`~dfsm_core.optimize.trust_region.solve_subproblem`).
-    callback : callable, optional
-        ``callback(machine, stage_index)`` after every reply; ``True`` stops the stage.
-
-    Returns
-    -------
-    OptimizeResult
-        The best point of all stages (feasible first, then by objective) with the last
-        stage's status, ``n_hf`` and ``n_lf`` the distinct points over all stages (each
-        later stage's start counted once), ``nit`` and ``history`` concatenated, and one
-        message per stage. A stage needs ``1 + n`` HF points for its centre and probes
-        (``gradient="regression"``) before its first step: give it the budget for that.
-    """
-    import dataclasses as _dc
-
-    opts = [s if isinstance(s, TrustRegionOptions) else TrustRegionOptions.from_dict(dict(s)) for s in stages] \
-        or [TrustRegionOptions()]
-    x = dict(problem.x0 if x0 is None else x0)
-    n_hf = n_lf = nit = 0
-    history = []
-    messages = []
-    res = None
-    best = None
-    sign = problem.objective.sign
-
-    def rank(r: OptimizeResult) -> tuple:
-        if not math.isfinite(r.objective):
-            return (2, math.inf, math.inf)
-        return (0, 0.0, sign * r.objective) if r.feasible else (1, r.max_violation, sign * r.objective)
-
-    for k, o in enumerate(opts):
-        reuse = 1 if k > 0 else 0
-        if max_hf is not None:
-            left = max_hf - n_hf + reuse
-            if left < 1 + reuse:
-                break
-            o = _dc.replace(o, max_hf=min(o.max_hf or left, left))
-        cb = None if callback is None else (lambda m, k=k: callback(m, k))
-        import warnings as _w
-        with _w.catch_warnings():
-            _w.simplefilter("ignore")
-            r = run_multifidelity(problem, evaluator, x, options=o, callback=cb,
-                                  solver=solver or solve_subproblem)
-        for h in r.history:
-            history.append(_dc.replace(h, iteration=nit + h.iteration, n_lf=n_lf + h.n_lf - reuse,
-                                       n_hf=n_hf + h.n_hf - reuse, note=f"stage {k}: {h.note}"))
-        n_hf += r.n_hf - reuse
-        n_lf += r.n_lf - reuse
-        nit += r.nit
-        messages.append(f"stage {k} ({o.gradient}): {r.message}")
-        res = r
-        if best is None or rank(r) < rank(best):
-            best = r
-        if r.status == -1 or rank(r)[0] == 2:
-            break
-        lo, hi = problem.lower, problem.upper
-        x = {name: float(np.clip(best.x[name], a, b)) for name, a, b in zip(problem.variable_names, lo, hi)}
-    assert res is not None and best is not None
-    # the best point of all stages, with the last stage's status (a stage that could not
-    # afford its first request leaves the previous stages' best)
-    out = _dc.replace(best, n_hf=n_hf, n_lf=n_lf, nit=nit, history=history, message="; ".join(messages),
-                      status=res.status, success=bool(res.success and best.feasible))
-    if not out.success:
-        import warnings as _w
-        from .optimize.problem import OptimizeWarning
-        _w.warn(out.message, OptimizeWarning, stacklevel=2)
-    return out
-
-
 # ----------------------------------------------------------------------------- building
 class BuiltStudy(NamedTuple):
     """What :func:`build_study` returns: ``problem, evaluator, x0`` (unpacks as a 3-tuple)."""
@@ -397,20 +296,20 @@ def _solve(spec: StudySpec, problem: Problem, ev: Any, x0: Mapping[str, float], 
     if spec.fidelity == "high":
         return run_high(problem, rep, x0, method=opt.method, options=opt.single_options())
 
-    seen: dict[int, int] = {}
+    seen = {"n": 0}
 
-    def cb(machine, stage):
-        h = machine.history
-        if h and seen.get(stage) != len(h):
-            seen[stage] = len(h)
-            last = h[-1]
-            _emit(progress, "iteration", design=label, stage=stage, iteration=last.iteration, merit=last.merit,
+    def cb(machine):
+        h = machine._s["history"]
+        if h and seen["n"] != len(h):
+            seen["n"] = len(h)
+            last = IterationRecord.from_dict(h[-1])
+            _emit(progress, "iteration", design=label, iteration=last.iteration, merit=last.merit,
                   accepted=last.accepted, radius=last.new_radius, n_lf=machine.n_lf, n_hf=machine.n_hf,
                   note=last.note)
         return None
 
-    return run_multifidelity_stages(problem, rep, x0, opt.stage_options(), max_hf=opt.max_hf,
-                                    solver=opt.solver(), callback=cb)
+    return run_multifidelity(problem, rep, x0, options=opt.trust_region_options(), callback=cb,
+                             solver=opt.solver())
 
 
 def run_study(spec: StudySpec | Mapping, progress: Progress | None = None, *,

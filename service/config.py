@@ -129,7 +129,6 @@ class Settings(BaseSettings):
                                                       "single.maxiter, subproblem.rounds).")
     spec_max_variables: int = Field(16, ge=1, description="Design variables of a study.")
     spec_max_designs: int = Field(12, ge=1, description="Plant designs of a ccd study (and 4x as many weight vectors).")
-    spec_max_stages: int = Field(8, ge=1, description="Trust-region stages.")
 
     @field_validator("database_url")
     @classmethod
@@ -178,8 +177,7 @@ class Settings(BaseSettings):
                           max_duration=self.spec_max_duration, min_dt=self.spec_min_dt,
                           max_case_steps=self.spec_max_case_steps, max_hf=self.spec_max_hf,
                           max_evals=self.spec_max_evals, max_iter=self.spec_max_iter,
-                          max_variables=self.spec_max_variables, max_designs=self.spec_max_designs,
-                          max_stages=self.spec_max_stages)
+                          max_variables=self.spec_max_variables, max_designs=self.spec_max_designs)
 
     def pepper(self) -> bytes:
         """The API key pepper as bytes (for :mod:`service.auth`)."""

@@ -64,10 +64,10 @@ def with_(path: str, value, base=BASE) -> dict:
     ("optimizer", {"method": "COBYQA", "single": {"max_evals": 2 ** 70}},
      r"^optimizer\.single\.max_evals: 1180591620717411303424 is above the limit of 5000 .*DFSM_SPEC_MAX_EVALS"),
     ("optimizer", {"trust_region": {"max_iter": 10 ** 9}}, r"^optimizer\.trust_region\.max_iter: 1000000000 is above"),
-    ("optimizer", {"stages": [{}, {"max_hf": 10 ** 6}]}, r"^optimizer\.stages\[1\]\.max_hf: 1000000 is above the "
+    ("optimizer", {"trust_region": {"max_hf": 10 ** 6}}, r"^optimizer\.trust_region\.max_hf: 1000000 is above the "
                                                          r"limit of 500"),
     ("optimizer", {"max_hf": 2 ** 63}, r"^optimizer\.max_hf: 9223372036854775808 is above the limit of 500"),
-    ("optimizer", {"stages": [{}] * 9}, r"^optimizer\.stages: 9 stages is above the limit of 8"),
+    ("optimizer", {"stages": [{}]}, r"^optimizer\.stages: was removed"),
     ("optimizer", {"subproblem": {"line_points": 10 ** 7}}, r"^optimizer\.subproblem\.line_points: 10000000 is above"),
     ("variables", [{"name": "omega_pc", "lower": 0, "upper": 1}] * 17,
      r"^variables: 17 design variables is above the limit of 16 \(server setting DFSM_SPEC_MAX_VARIABLES\)"),
@@ -251,7 +251,7 @@ CCD = {**BASE, "kind": "ccd", "objectives": ["del_t", "gen_speed_std"], "ccd": {
     (BASE, "hf.nope"), (BASE, "hf.plant.nope"), (BASE, "controller.nope"), (BASE, "dfsm.nope"),
     (BASE, "dfsm.build.nope"), (BASE, "dfsm.build.fit.nope"), (BASE, "optimizer.nope"),
     (BASE, "optimizer.single.nope"), (BASE, "optimizer.trust_region.nope"), (BASE, "optimizer.subproblem.nope"),
-    ({**BASE, "optimizer": {"stages": [{}]}}, "optimizer.stages.0.nope"), (CCD, "ccd.nope"),
+    (CCD, "ccd.nope"),
     (CCD, "ccd.update.nope"), (CCD, "ccd.update.fit.nope"),
 ])
 def test_unknown_fields_are_refused_everywhere(base, path):
