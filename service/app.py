@@ -4,18 +4,23 @@
 head of the shipped migrations (:class:`~service.db.schema.SchemaError`, whose message
 names ``dfsm db upgrade``); it never creates tables itself.
 
-Error answers are always ``{"detail": ...}``:
+Every error answer is RFC 9457 problem details (``application/problem+json``:
+``type``, ``title``, ``status``, ``detail``, and ``field``/``errors`` for bad input;
+:mod:`service.problems`):
 
 - 401 ``Invalid or missing API key``;
 - 404 with a fixed detail per resource (``Dataset not found``) for a missing id and for
   another team's id alike (:class:`~service.db.repository.NotFound`);
 - 409 for conflicts (:class:`~service.db.repository.Conflict`, stale optimizer state, an HF
-  request that is already answered);
-- 413 / 415 for uploads that are too large or not multipart;
-- 422 for bad input: request validation (FastAPI's list naming each field), and every
-  ``ValueError``, which includes every error of :mod:`dfsm_core` (its message as detail);
+  request that is already answered, an ``Idempotency-Key`` reused with another request);
+- 413 for a body beyond ``DFSM_MAX_BODY_BYTES`` (JSON; refused before it is parsed) or an
+  upload beyond ``DFSM_MAX_UPLOAD_BYTES``; 415 for uploads that are not multipart;
+- 422 for bad input: request validation (``errors`` names each field, never echoing the
+  input), every integer beyond its column's range, and every ``ValueError``, which includes
+  every error of :mod:`dfsm_core` (its message as detail, cut to 2000 characters);
 - 503 ``Database unavailable`` when the database cannot be reached;
-- 500 ``Internal server error`` otherwise, logged with its traceback, never sent.
+- 500 ``Internal server error`` otherwise, logged with its traceback, never sent (and the
+  connection is kept).
 """
 from __future__ import annotations
 
@@ -23,17 +28,15 @@ import logging
 from contextlib import asynccontextmanager
 from typing import Optional
 
-from fastapi import FastAPI, Request, status
-from fastapi.responses import JSONResponse
-from sqlalchemy.exc import OperationalError
+from fastapi import FastAPI
 
 from . import __version__
 from .artifacts import ArtifactStore
 from .config import Settings, get_settings
-from .db import repository as repo
 from .db.schema import check_schema
 from .db.session import make_engine, make_read_session_factory, make_session_factory
 from .deps import Database
+from .problems import BodyLimit, CatchAll, install_problem_handlers, problem_openapi
 from .routes import datasets, evaluations, health, hf_requests, studies, teams
 from .routes import models as models_routes
 
@@ -50,35 +53,6 @@ function surrogate model (DFSM, low fidelity) and OpenFAST (high fidelity).
 Authenticate with a team API key: `Authorization: Bearer dfsm_...` (`dfsm team create NAME`).
 List routes paginate with `?offset=&limit=` and answer `{"data": [...], "count": N}`.
 """
-
-
-def _detail(code: int, detail: str, headers: Optional[dict] = None) -> JSONResponse:
-    return JSONResponse({"detail": detail}, status_code=code, headers=headers)
-
-
-def _install_error_handlers(app: FastAPI) -> None:
-    @app.exception_handler(repo.NotFound)
-    async def _not_found(request: Request, exc: repo.NotFound):
-        return _detail(status.HTTP_404_NOT_FOUND, exc.detail)
-
-    @app.exception_handler(repo.Conflict)
-    async def _conflict(request: Request, exc: repo.Conflict):
-        return _detail(status.HTTP_409_CONFLICT, str(exc))
-
-    @app.exception_handler(ValueError)
-    async def _bad_value(request: Request, exc: ValueError):
-        # dfsm_core errors (DFSMError, DataError, DimensionError) are ValueErrors.
-        return _detail(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc))
-
-    @app.exception_handler(OperationalError)
-    async def _db_down(request: Request, exc: OperationalError):
-        logger.error("database error on %s %s: %s", request.method, request.url.path, exc)
-        return _detail(status.HTTP_503_SERVICE_UNAVAILABLE, "Database unavailable")
-
-    @app.exception_handler(Exception)
-    async def _internal(request: Request, exc: Exception):
-        logger.exception("unhandled error on %s %s", request.method, request.url.path)
-        return _detail(status.HTTP_500_INTERNAL_SERVER_ERROR, "Internal server error")
 
 
 def _preload_request_imports(settings: Settings) -> None:
@@ -175,9 +149,26 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     app.state.db = Database(engine=engine, sessions=make_session_factory(engine))
     app.state.read_sessions = make_read_session_factory(engine)  # the GET routes' (autocommit)
     app.state.artifacts = store
-    _install_error_handlers(app)
+    install_problem_handlers(app)
     for module in (health, teams, datasets, studies, evaluations, hf_requests):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(models_routes.router, prefix=API_PREFIX)
+    _problem_openapi(app)
+    # innermost first: the catch-all sees every exception of the app, the body limit refuses
+    # an oversized body before anything reads it, the in-flight limit is outermost
+    app.add_middleware(CatchAll)
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(_InFlightLimit, limit=_pool_capacity(engine))
     return app
+
+
+def _problem_openapi(app: FastAPI) -> None:
+    """The OpenAPI document with every error response as problem details (built once)."""
+    base = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            app.openapi_schema = problem_openapi(base(), public_paths=(f"{API_PREFIX}/health",))
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

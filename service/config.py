@@ -18,7 +18,17 @@ DFSM_REDIS_URL            unset                                broker; unset = i
  / REDIS_URL
 DFSM_ARTIFACT_DIR         ``./.dfsm/artifacts``                uploaded files, models, bundles
 DFSM_MAX_UPLOAD_BYTES     ``200000000`` (200 MB)               total file bytes per upload
-DFSM_API_KEY_PEPPER       ``changethis`` (placeholder)         secret mixed into key hashes
+DFSM_MAX_BODY_BYTES       ``1000000`` (1 MB)                   any other request body (JSON),
+                                                               refused (413) before parsing
+DFSM_API_KEY_PEPPER       ``changethis`` (placeholder)         secret mixed into key hashes;
+                                                               outside development at least 32
+                                                               characters, not a placeholder
+DFSM_TEAM_MAX_RUNNING     ``2``                                studies of one team that run at
+                                                               once (started, not finished); the
+                                                               others wait ``queued``
+DFSM_TEAM_MAX_QUEUED_HF   ``8``                                HF tasks of one team in the
+                                                               queues at once; the rest of a
+                                                               fan-out is sent as they finish
 DFSM_DB_POOL_SIZE         ``10``                               PostgreSQL connections an API
                                                                process keeps open
 DFSM_DB_MAX_OVERFLOW      ``30``                               extra connections it may open
@@ -34,9 +44,16 @@ with 40, 70 at once go through (100 at once still lock: the cure is in the write
 the pool). Two API processes at their peak use 80 of PostgreSQL's default 100 connections:
 lower both numbers when more processes share the server. SQLite (one writer, a file) keeps SQLAlchemy's defaults.
 
-The API key pepper is refused while it is the placeholder unless ``DFSM_ENV`` is
-``development`` (where it is only logged as a warning). Changing the pepper invalidates
-every issued API key.
+The API key pepper is refused when it is a known placeholder outside ``DFSM_ENV=development``
+(there it is only logged as a warning), and when it is shorter than :data:`MIN_PEPPER_LENGTH`
+(32) characters in ``staging`` and ``production``: a known placeholder (:data:`PLACEHOLDER_SECRETS`: ``changethis``, ``changeme``, ``secret``, ...,
+compared without surrounding blanks and case). Changing the pepper invalidates every issued
+API key.
+
+The per-team limits keep one team from taking every worker: a team's studies beyond
+``DFSM_TEAM_MAX_RUNNING`` stay ``queued`` (the sweeper starts them as others finish), and a
+study sends at most ``DFSM_TEAM_MAX_QUEUED_HF`` HF tasks of its team to the queue at once
+(counting the team's HF rows already running), the rest as the first ones finish.
 """
 from __future__ import annotations
 
@@ -48,10 +65,17 @@ from typing import Literal, Optional
 from pydantic import AliasChoices, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["Settings", "get_settings", "normalize_database_url", "PLACEHOLDER_SECRET", "DEFAULT_DATABASE_URL"]
+__all__ = ["Settings", "get_settings", "normalize_database_url", "PLACEHOLDER_SECRET", "PLACEHOLDER_SECRETS",
+           "MIN_PEPPER_LENGTH", "DEFAULT_DATABASE_URL"]
 
 #: The value that :attr:`Settings.api_key_pepper` refuses outside development.
 PLACEHOLDER_SECRET = "changethis"
+#: Peppers refused outside development (compared stripped and lower-cased).
+PLACEHOLDER_SECRETS = frozenset({PLACEHOLDER_SECRET, "changeme", "change-me", "change_me", "secret", "password",
+                                 "pepper", "dfsm", "test", "example", "default", "xxx", "todo", "replaceme",
+                                 "your-secret-here", "changethis-in-production"})
+#: Shortest pepper accepted outside development.
+MIN_PEPPER_LENGTH = 32
 #: The embedded default database: a SQLite file relative to the working directory.
 DEFAULT_DATABASE_URL = "sqlite:///./.dfsm/dfsm.db"
 
@@ -95,6 +119,11 @@ class Settings(BaseSettings):
     )
     artifact_dir: Path = Field(Path("./.dfsm/artifacts"), description="Folder of stored files.")
     max_upload_bytes: int = Field(200_000_000, gt=0, description="Total file bytes accepted per upload request.")
+    max_body_bytes: int = Field(1_000_000, gt=0, description="Largest request body other than an upload (JSON); "
+                                                             "a larger one is 413 before it is parsed.")
+    team_max_running: int = Field(2, ge=1, description="Studies of one team running at once (started and not "
+                                                       "finished); the others wait queued.")
+    team_max_queued_hf: int = Field(8, ge=1, description="HF tasks of one team queued or running at once.")
     db_pool_size: int = Field(10, ge=1, description="PostgreSQL connections an API process keeps in its pool.")
     db_max_overflow: int = Field(30, ge=0, description="Connections beyond the pool opened under a burst, closed "
                                                        "when returned.")
@@ -117,9 +146,15 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _refuse_placeholder_secret(self) -> "Settings":
-        if self.api_key_pepper.get_secret_value() == PLACEHOLDER_SECRET:
+        pepper = self.api_key_pepper.get_secret_value()
+        problem = None
+        if pepper.strip().lower() in PLACEHOLDER_SECRETS:
+            problem = "is a placeholder"
+        elif len(pepper.strip()) < MIN_PEPPER_LENGTH and self.env in ("staging", "production"):
+            problem = f"is {len(pepper.strip())} characters long, shorter than {MIN_PEPPER_LENGTH}"
+        if problem is not None:
             msg = (
-                f"DFSM_API_KEY_PEPPER is the placeholder {PLACEHOLDER_SECRET!r}; set it to a long random "
+                f"DFSM_API_KEY_PEPPER {problem}; set it to a long random "
                 "secret (python -c 'import secrets; print(secrets.token_urlsafe(32))')"
             )
             if self.env == "development":

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Iterator, Optional
 
-from fastapi import Depends, HTTPException, Query, Request, status
+from fastapi import Depends, HTTPException, Path, Query, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -20,6 +20,7 @@ from .auth import UNAUTHORIZED_DETAIL
 from .config import Settings
 from .db import repository as repo
 from .db.models import Team
+from .schemas.common import INT32_MAX
 
 __all__ = [
     "Database",
@@ -35,7 +36,16 @@ __all__ = [
     "ArtifactsDep",
     "CurrentTeam",
     "PaginationDep",
+    "IdPath",
+    "IdQuery",
+    "INT32_MAX",
 ]
+
+#: A row id in a path (``/studies/{study_id}``): 1 .. 2**31 - 1 (the id columns' range); any
+#: other integer is a 422 naming the parameter, never a query.
+IdPath = Annotated[int, Path(ge=1, le=INT32_MAX, description="A row id (1 .. 2147483647).")]
+#: An optional row id in a query (``?study_id=``), same range.
+IdQuery = Annotated[Optional[int], Query(ge=1, le=INT32_MAX, description="A row id (1 .. 2147483647).")]
 
 
 @dataclass
@@ -98,7 +108,7 @@ class Pagination:
 
 
 def pagination(
-    offset: Annotated[int, Query(ge=0, description="Rows to skip.")] = 0,
+    offset: Annotated[int, Query(ge=0, le=INT32_MAX, description="Rows to skip.")] = 0,
     limit: Annotated[int, Query(ge=1, le=repo.MAX_PAGE, description="Rows to return (at most 1000).")] = 100,
 ) -> Pagination:
     return Pagination(offset=offset, limit=limit)

@@ -131,6 +131,24 @@ class NotFound(RepositoryError, LookupError):
         self.detail = detail
 
 
+#: The range of the id columns (32-bit ``INTEGER``): an id outside it names no row, and is
+#: never sent to the database (PostgreSQL would refuse it with an error, not an empty result).
+ID_MIN, ID_MAX = 1, 2**31 - 1
+
+
+def _check_id(value: Any, detail: str) -> int:
+    """``value`` as an id, or :class:`NotFound` (``detail``) when it cannot name a row."""
+    import operator
+
+    try:
+        v = operator.index(value)
+    except TypeError:
+        raise NotFound(detail) from None
+    if isinstance(value, bool) or not ID_MIN <= v <= ID_MAX:
+        raise NotFound(detail)
+    return v
+
+
 class Conflict(RepositoryError):
     """The change conflicts with the stored state (duplicate name, wrong status)."""
 
@@ -293,6 +311,7 @@ def revoke_api_key(session: Session, team_id: int, key_id: int) -> ApiKey:
     NotFound
         No such key in this team ("API key not found").
     """
+    _check_id(key_id, "API key not found")
     row = session.scalar(select(ApiKey).where(ApiKey.id == key_id, ApiKey.team_id == team_id))
     if row is None:
         raise NotFound("API key not found")
@@ -370,6 +389,7 @@ def get_dataset(session: Session, team_id: int, dataset_id: int) -> Dataset:
     NotFound
         Missing, or another team's ("Dataset not found").
     """
+    _check_id(dataset_id, "Dataset not found")
     ds = session.scalar(select(Dataset).where(Dataset.id == dataset_id, Dataset.team_id == team_id))
     if ds is None:
         raise NotFound("Dataset not found")
@@ -413,6 +433,7 @@ def get_model(session: Session, model_id: int, team_id: Optional[int] = None) ->
     NotFound
         Missing, or another team's ("Model not found").
     """
+    _check_id(model_id, "Model not found")
     where = [DFSMModel.id == model_id] + ([DFSMModel.team_id == team_id] if team_id is not None else [])
     row = session.scalar(select(DFSMModel).where(*where))
     if row is None:
@@ -518,6 +539,7 @@ def get_study(session: Session, study_id: int, team_id: Optional[int] = None, *,
     NotFound
         Missing, or another team's ("Study not found").
     """
+    _check_id(study_id, "Study not found")
     params = {"study_id": study_id} if team_id is None else {"study_id": study_id, "team_id": team_id}
     row = session.scalar(_SQL_GET_STUDY[team_id is not None, bool(with_state)], params)
     if row is None:
@@ -751,6 +773,7 @@ def append_iteration(session: Session, study_id: int, index: int, *, center: Any
 
 def _check_study_team(session: Session, study_id: int, team_id: Optional[int]) -> None:
     """Raise :class:`NotFound` unless the study exists and is the team's (reads its id only)."""
+    _check_id(study_id, "Study not found")
     if team_id is not None and session.scalar(_SQL_TEAM_STUDY_ID, {"study_id": study_id, "team_id": team_id}) is None:
         raise NotFound("Study not found")
 
@@ -818,6 +841,7 @@ def get_evaluation(session: Session, evaluation_id: int, team_id: Optional[int] 
     NotFound
         Missing, or another team's ("Evaluation not found").
     """
+    _check_id(evaluation_id, "Evaluation not found")
     where = [Evaluation.id == evaluation_id] + ([Evaluation.team_id == team_id] if team_id is not None else [])
     row = session.scalar(select(Evaluation).where(*where).execution_options(populate_existing=True))
     if row is None:
@@ -1012,6 +1036,7 @@ def get_hf_request(session: Session, request_id: int, team_id: Optional[int] = N
     NotFound
         Missing, or another team's ("HF request not found").
     """
+    _check_id(request_id, "HF request not found")
     stmt: Select = select(HFRequest).where(HFRequest.id == request_id)
     if team_id is not None:
         stmt = stmt.join(Study, Study.id == HFRequest.study_id).where(Study.team_id == team_id)

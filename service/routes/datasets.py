@@ -28,7 +28,7 @@ from sqlalchemy.orm import Session
 from ..artifacts import ArtifactStore
 from ..db import repository as repo
 from ..db.models import DatasetKind
-from ..deps import ArtifactsDep, CurrentTeam, PaginationDep, SessionDep, SettingsDep
+from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..schemas.datasets import DatasetPublic, DatasetsPublic
 from ..uploads import ParsedUpload, StagedFile, UploadError, multipart_files_body, parse_upload
@@ -142,6 +142,6 @@ def list_datasets(team: CurrentTeam, session: SessionDep, page: PaginationDep) -
 
 
 @router.get("/{dataset_id}", response_model=DatasetPublic, responses={404: {"model": ErrorPublic}})
-def read_dataset(dataset_id: int, team: CurrentTeam, session: SessionDep) -> DatasetPublic:
+def read_dataset(dataset_id: IdPath, team: CurrentTeam, session: SessionDep) -> DatasetPublic:
     """One of the team's datasets (404 `Dataset not found` for a missing or another team's id)."""
     return DatasetPublic.model_validate(repo.get_dataset(session, team.id, dataset_id))

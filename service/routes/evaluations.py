@@ -14,6 +14,7 @@ from fastapi import APIRouter, Query, Request
 from sqlalchemy.orm import Session
 
 from ..db import repository as repo
+from ..deps import INT32_MAX, IdPath
 from ..db.models import Team
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import EvaluationPublic, EvaluationsPublic, TimeSeriesPublic, finite_or_none
@@ -31,7 +32,7 @@ async def list_evaluations(request: Request, credentials: BearerCredentials, pag
                            state: Annotated[Optional[str], Query(description="pending, running, done or failed.")]
                            = None,
                            fidelity: Annotated[Optional[str], Query(description="low or high.")] = None,
-                           after: Annotated[Optional[int], Query(ge=0, description="Only ids > after.")] = None,
+                           after: Annotated[Optional[int], Query(ge=0, le=INT32_MAX, description="Only ids > after.")] = None,
                            ) -> EvaluationsPublic:
     """The team's evaluations by id (the shared HF cache)."""
     def read(session: Session, team: Team) -> EvaluationsPublic:
@@ -43,7 +44,7 @@ async def list_evaluations(request: Request, credentials: BearerCredentials, pag
 
 
 @router.get("/{evaluation_id}", response_model=EvaluationPublic, responses=_NOT_FOUND)
-async def read_evaluation(evaluation_id: int, request: Request, credentials: BearerCredentials) -> EvaluationPublic:
+async def read_evaluation(evaluation_id: IdPath, request: Request, credentials: BearerCredentials) -> EvaluationPublic:
     """One of the team's evaluations."""
     def read(session: Session, team: Team) -> EvaluationPublic:
         return EvaluationPublic.of(repo.get_evaluation(session, evaluation_id, team_id=team.id))
@@ -54,7 +55,7 @@ async def read_evaluation(evaluation_id: int, request: Request, credentials: Bea
 @router.get("/{evaluation_id}/timeseries", response_model=TimeSeriesPublic,
             responses={404: {"model": ErrorPublic, "description": "`Evaluation not found` or `Time series not "
                                                                   "found`."}})
-async def read_timeseries(evaluation_id: int, request: Request, credentials: BearerCredentials,
+async def read_timeseries(evaluation_id: IdPath, request: Request, credentials: BearerCredentials,
                           signals: Annotated[Optional[str], Query(description="Comma-separated signal names "
                                                                               "(default: all).")] = None,
                           every: Annotated[int, Query(ge=1, le=10000, description="Every n-th sample.")] = 1,

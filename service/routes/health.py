@@ -1,13 +1,23 @@
-"""``GET /v1/health``: database reachable and at the head schema, Redis reachable if configured."""
+"""``GET /v1/health``: database reachable and at the head schema, Redis reachable if configured.
+
+Without a valid API key the answer says only ok or not ok: 200 ``{"status": "ok"}``, or 503
+problem details ``{"detail": "not ok"}``. With a team's key it also shows the version, the
+database dialect and schema revision and Redis (on 503 inside the problem's ``health``
+member).
+"""
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import SQLAlchemyError
 
 from .. import __version__
+from ..auth import looks_like_key
+from ..db import repository as repo
 from ..db.schema import head_revisions, schema_status
-from ..deps import DatabaseDep, SettingsDep
+from ..deps import DatabaseDep, SettingsDep, _bearer
+from ..problems import problem_response
+from ..schemas.common import ErrorPublic
 from ..schemas.health import DatabaseHealth, HealthPublic, RedisHealth
 
 router = APIRouter(tags=["health"])
@@ -29,9 +39,23 @@ def _redis_health(url: str | None) -> RedisHealth:
         return RedisHealth(configured=True, ok=False, error=f"{type(exc).__name__}: {exc}")
 
 
-@router.get("/health", response_model=HealthPublic, responses={503: {"model": HealthPublic}})
-def health(db: DatabaseDep, settings: SettingsDep):
-    """Service health; 200 when everything is usable, 503 (same body) when something is not."""
+def _authenticated(db, settings, credentials) -> bool:
+    if credentials is None or credentials.scheme.lower() != "bearer" or not looks_like_key(credentials.credentials):
+        return False
+    try:
+        with db.sessions() as s:
+            repo.authenticate_key(s, credentials.credentials.strip(), settings.pepper())
+        return True
+    except (repo.InvalidKey, SQLAlchemyError):
+        return False
+
+
+@router.get("/health", response_model=HealthPublic,
+            responses={503: {"model": ErrorPublic, "description": "Not ok: `detail` is `not ok`; with an API key "
+                                                                 "the problem's `health` member is the report."}})
+def health(db: DatabaseDep, settings: SettingsDep, credentials=Depends(_bearer)):
+    """Service health; 200 when everything is usable, 503 when something is not. Without an API
+    key only ok / not ok; with one, the full report."""
     head = ",".join(head_revisions())
     try:
         st = schema_status(db.engine)
@@ -43,5 +67,11 @@ def health(db: DatabaseDep, settings: SettingsDep):
                              error=f"database not reachable: {type(exc).__name__}")
     rh = _redis_health(settings.redis_url)
     ok = dbh.ok and (rh.ok is not False)
-    body = HealthPublic(status="ok" if ok else "degraded", version=__version__, database=dbh, redis=rh)
-    return JSONResponse(body.model_dump(mode="json"), status_code=200 if ok else 503)
+    full = _authenticated(db, settings, credentials)
+    if ok:
+        body = HealthPublic(status="ok", version=__version__, database=dbh, redis=rh) if full \
+            else HealthPublic(status="ok")
+        return JSONResponse(body.model_dump(mode="json", exclude_none=not full), status_code=200)
+    extra = {"health": HealthPublic(status="degraded", version=__version__, database=dbh, redis=rh)
+             .model_dump(mode="json")} if full else {}
+    return problem_response(503, "not ok", **extra)

@@ -32,7 +32,7 @@ from sqlalchemy.orm import Session
 from .. import hf_requests as svc
 from ..artifacts import ArtifactStore
 from ..db import repository as repo
-from ..deps import ArtifactsDep, CurrentTeam, PaginationDep, SessionDep, SettingsDep
+from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..uploads import multipart_files_body
 from ..schemas.hf_requests import HFRequestPublic, HFRequestsPublic
@@ -60,7 +60,7 @@ def _page(session: Session, store: ArtifactStore, rows: list, count: int) -> HFR
 @router.get("/hf-requests", response_model=HFRequestsPublic)
 def list_hf_requests(team: CurrentTeam, session: SessionDep, store: ArtifactsDep, page: PaginationDep,
                      status_: StatusQuery = None,
-                     study_id: Annotated[Optional[int], Query(description="Only this study's.")] = None,
+                     study_id: Annotated[Optional[int], Query(ge=1, le=INT32_MAX, description="Only this study's.")] = None,
                      ) -> HFRequestsPublic:
     """The team's HF requests by id (``?status=pending``: the ones waiting for results)."""
     rows, count = repo.list_team_hf_requests(session, team.id, status=status_, study_id=study_id,
@@ -70,7 +70,7 @@ def list_hf_requests(team: CurrentTeam, session: SessionDep, store: ArtifactsDep
 
 @router.get("/studies/{study_id}/hf-requests", response_model=HFRequestsPublic,
             responses={404: {"model": ErrorPublic, "description": "`Study not found`."}})
-def list_study_hf_requests(study_id: int, team: CurrentTeam, session: SessionDep, store: ArtifactsDep,
+def list_study_hf_requests(study_id: IdPath, team: CurrentTeam, session: SessionDep, store: ArtifactsDep,
                            page: PaginationDep, status_: StatusQuery = None) -> HFRequestsPublic:
     """One study's HF requests by id."""
     rows, count = repo.list_team_hf_requests(session, team.id, status=status_, study_id=study_id,
@@ -79,14 +79,14 @@ def list_study_hf_requests(study_id: int, team: CurrentTeam, session: SessionDep
 
 
 @router.get("/hf-requests/{request_id}", response_model=HFRequestPublic, responses=_NOT_FOUND)
-def read_hf_request(request_id: int, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> HFRequestPublic:
+def read_hf_request(request_id: IdPath, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> HFRequestPublic:
     """One HF request: the design point, per case the file to send back, the channels it must hold."""
     return svc.to_public(session, repo.get_hf_request(session, request_id, team_id=team.id), store)
 
 
 @router.get("/hf-requests/{request_id}/bundle", response_class=FileResponse, responses={
     **_NOT_FOUND, 200: {"content": {"application/zip": {}}, "description": "The bundle (.zip)."}})
-def download_bundle(request_id: int, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> FileResponse:
+def download_bundle(request_id: IdPath, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> FileResponse:
     """The request's bundle: ``manifest.json``, ``README.txt``, ``DISCON.IN``, the wind/wave inputs
     (or case decks) per case. Streamed from the artifact folder."""
     req = repo.get_hf_request(session, request_id, team_id=team.id)
@@ -112,7 +112,7 @@ def _ingest(session: Session, store: ArtifactStore, team_id: int, request_id: in
 @router.post("/hf-requests/{request_id}/results", response_model=HFRequestPublic, openapi_extra=_UPLOAD_BODY,
              responses={**_NOT_FOUND, 409: {"model": ErrorPublic, "description": "Already answered."},
                         413: {"model": ErrorPublic}, 415: {"model": ErrorPublic}, 422: {"model": ErrorPublic}})
-async def upload_results(request_id: int, request: Request, team: CurrentTeam, session: SessionDep,
+async def upload_results(request_id: IdPath, request: Request, team: CurrentTeam, session: SessionDep,
                          store: ArtifactsDep, settings: SettingsDep, dispatcher: DispatcherDep) -> HFRequestPublic:
     """Answer an HF request with its OpenFAST outputs (one per case); the study then resumes."""
     await run_in_threadpool(_precheck, session, team.id, request_id)  # 404 / 409 before reading the body

@@ -24,7 +24,7 @@ from fastapi.responses import FileResponse
 
 from .. import models_service as svc
 from ..db import repository as repo
-from ..deps import ArtifactsDep, CurrentTeam, PaginationDep, SessionDep
+from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep
 from ..schemas.common import ErrorPublic
 from ..schemas.models import ModelCreate, ModelDetailPublic, ModelPublic, ModelsPublic
 from .studies import get_dispatcher
@@ -65,7 +65,7 @@ def list_models(team: CurrentTeam, session: SessionDep, page: PaginationDep) -> 
 
 
 @router.get("/{model_id}", response_model=ModelDetailPublic, responses=_NOT_FOUND)
-def read_model(model_id: int, team: CurrentTeam, session: SessionDep) -> ModelDetailPublic:
+def read_model(model_id: IdPath, team: CurrentTeam, session: SessionDep) -> ModelDetailPublic:
     """One of the team's models: status, spec, summary and full fit report once done, error if failed."""
     return ModelDetailPublic.of(repo.get_model(session, model_id, team_id=team.id))
 
@@ -76,7 +76,7 @@ def read_model(model_id: int, team: CurrentTeam, session: SessionDep) -> ModelDe
                              "description": "The model file (`DFSM.load` reads it)."},
                        409: {"model": ErrorPublic, "description": "The model is not done (the detail says its "
                                                                   "status, and why a failed one failed)."}})
-def download_model(model_id: int, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> FileResponse:
+def download_model(model_id: IdPath, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> FileResponse:
     """The fitted model as a ``.dfsm.npz`` file (``dfsm_core.dfsm.DFSM.load``)."""
     row = svc.model_file(session, team.id, model_id)
     path = store.path(row.artifact_path)

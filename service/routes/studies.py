@@ -24,7 +24,7 @@ from sqlalchemy.orm import Session
 from .. import studies_service as svc
 from ..db import repository as repo
 from ..db.models import Evaluation, Team
-from ..deps import ArtifactsDep, CurrentTeam, Pagination, SessionDep, _bearer, current_team
+from ..deps import _bearer, ArtifactsDep, current_team, CurrentTeam, IdPath, INT32_MAX, Pagination, SessionDep
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import (
     IterationPublic,
@@ -75,7 +75,7 @@ async def team_read(request: Request, credentials: Optional[HTTPAuthorizationCre
 
 
 async def read_page(
-    offset: Annotated[int, Query(ge=0, description="Rows to skip.")] = 0,
+    offset: Annotated[int, Query(ge=0, le=INT32_MAX, description="Rows to skip.")] = 0,
     limit: Annotated[int, Query(ge=1, le=repo.MAX_PAGE, description="Rows to return (at most 1000).")] = 100,
 ) -> Pagination:
     """:func:`service.deps.pagination` (the same parameters) as a coroutine: no thread hop."""
@@ -149,7 +149,7 @@ async def list_studies(request: Request, credentials: BearerCredentials, page: R
 
 
 @router.get("/{study_id}", response_model=StudyPublic, responses=_NOT_FOUND)
-async def read_study(study_id: int, request: Request, credentials: BearerCredentials) -> StudyPublic:
+async def read_study(study_id: IdPath, request: Request, credentials: BearerCredentials) -> StudyPublic:
     """One of the team's studies with its progress."""
     def read(session: Session, team: Team) -> StudyPublic:
         return StudyPublic.model_validate(repo.get_study(session, study_id, team_id=team.id, with_state=False))
@@ -158,7 +158,7 @@ async def read_study(study_id: int, request: Request, credentials: BearerCredent
 
 
 @router.post("/{study_id}/cancel", response_model=StudyPublic, responses=_NOT_FOUND)
-def cancel_study(study_id: int, team: CurrentTeam, session: SessionDep) -> StudyPublic:
+def cancel_study(study_id: IdPath, team: CurrentTeam, session: SessionDep) -> StudyPublic:
     """Cancel a study (cooperative: running work finishes its step, nothing new starts).
     A finished study keeps its status."""
     study = svc.cancel_study(session, team.id, study_id)
@@ -168,7 +168,7 @@ def cancel_study(study_id: int, team: CurrentTeam, session: SessionDep) -> Study
 
 @router.post("/{study_id}/resume", response_model=StudyPublic,
              responses={**_NOT_FOUND, 409: {"model": ErrorPublic, "description": "Not cancelled or failed."}})
-def resume_study(study_id: int, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep) -> StudyPublic:
+def resume_study(study_id: IdPath, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep) -> StudyPublic:
     """Resume a cancelled or failed study from its last saved optimizer state."""
     study = svc.resume_study(session, team.id, study_id)
     session.commit()
@@ -177,9 +177,8 @@ def resume_study(study_id: int, team: CurrentTeam, session: SessionDep, dispatch
 
 
 @router.get("/{study_id}/iterations", response_model=IterationsPublic, responses=_NOT_FOUND)
-async def list_iterations(study_id: int, request: Request, credentials: BearerCredentials, page: ReadPage,
-                          after: Annotated[Optional[int], Query(ge=-1, description="Only iterations with index > "
-                                                                                   "after.")] = None,
+async def list_iterations(study_id: IdPath, request: Request, credentials: BearerCredentials, page: ReadPage,
+                          after: Annotated[Optional[int], Query(ge=-1, le=INT32_MAX, description="Only iterations with index > after.")] = None,
                           ) -> IterationsPublic:
     """The study's iterations by index (poll with ``?after=<last index>``)."""
     def read(session: Session, team: Team) -> IterationsPublic:
@@ -191,9 +190,8 @@ async def list_iterations(study_id: int, request: Request, credentials: BearerCr
 
 
 @router.get("/{study_id}/evaluations", response_model=StudyEvaluationsPublic, responses=_NOT_FOUND)
-async def list_study_evaluations(study_id: int, request: Request, credentials: BearerCredentials, page: ReadPage,
-                                 after: Annotated[Optional[int], Query(ge=0, description="Only evaluations with seq "
-                                                                                         "> after.")] = None,
+async def list_study_evaluations(study_id: IdPath, request: Request, credentials: BearerCredentials, page: ReadPage,
+                                 after: Annotated[Optional[int], Query(ge=0, le=INT32_MAX, description="Only evaluations with seq > after.")] = None,
                                  ) -> StudyEvaluationsPublic:
     """Every evaluation the study used, cached ones included, in the order it used them
     (``seq``; poll with ``?after=<last seq>``)."""
@@ -214,7 +212,7 @@ async def list_study_evaluations(study_id: int, request: Request, credentials: B
 @router.get("/{study_id}/optimum", response_model=OptimumPublic,
             responses={404: {"model": ErrorPublic, "description": "`Study not found`, or no optimum yet (the detail "
                                                                   "says why)."}})
-async def read_optimum(study_id: int, request: Request, credentials: BearerCredentials) -> OptimumPublic:
+async def read_optimum(study_id: IdPath, request: Request, credentials: BearerCredentials) -> OptimumPublic:
     """The optimum of a finished study (404 until it is done)."""
     def read(session: Session, team: Team) -> OptimumPublic:
         study = repo.get_study(session, study_id, team_id=team.id, with_state=False)
@@ -225,7 +223,7 @@ async def read_optimum(study_id: int, request: Request, credentials: BearerCrede
 
 
 @router.get("/{study_id}/pareto", response_model=ParetoPublic, responses=_NOT_FOUND)
-async def read_pareto(study_id: int, request: Request, credentials: BearerCredentials) -> ParetoPublic:
+async def read_pareto(study_id: IdPath, request: Request, credentials: BearerCredentials) -> ParetoPublic:
     """The Pareto front of a multi-objective study (empty for a single-objective one)."""
     def read(session: Session, team: Team) -> ParetoPublic:
         rows = repo.list_pareto_points(session, study_id, team_id=team.id)

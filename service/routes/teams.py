@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 
 from ..db import repository as repo
-from ..deps import CurrentTeam, SessionDep, SettingsDep
+from ..deps import CurrentTeam, IdPath, INT32_MAX, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..schemas.teams import ApiKeyCreate, ApiKeyCreated, ApiKeyPublic, ApiKeysPublic, TeamPublic
 
@@ -34,7 +34,7 @@ def create_my_key(body: ApiKeyCreate, team: CurrentTeam, session: SessionDep, se
 
 
 @router.delete("/me/keys/{key_id}", response_model=ApiKeyPublic, responses={404: {"model": ErrorPublic}})
-def revoke_my_key(key_id: int, team: CurrentTeam, session: SessionDep) -> ApiKeyPublic:
+def revoke_my_key(key_id: IdPath, team: CurrentTeam, session: SessionDep) -> ApiKeyPublic:
     """Revoke one of the team's keys (404 `API key not found` for another team's key)."""
     row = repo.revoke_api_key(session, team.id, key_id)
     session.commit()

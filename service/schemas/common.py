@@ -3,7 +3,9 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict
 
-__all__ = ["ErrorPublic", "ORMModel"]
+from ..problems import Problem
+
+__all__ = ["ErrorPublic", "ORMModel", "INT32_MAX", "Problem"]
 
 
 class ORMModel(BaseModel):
@@ -12,7 +14,9 @@ class ORMModel(BaseModel):
     model_config = ConfigDict(from_attributes=True)
 
 
-class ErrorPublic(BaseModel):
-    """Every non-validation error: ``{"detail": "..."}``."""
+#: Every error answer: RFC 9457 problem details (:class:`service.problems.Problem`).
+ErrorPublic = Problem
 
-    detail: str
+#: The largest value of the database's integer columns (ids, indexes, cursors): a larger
+#: integer parameter is refused with a 422 before any query.
+INT32_MAX = 2**31 - 1

@@ -24,7 +24,9 @@ class RedisHealth(BaseModel):
 
 
 class HealthPublic(BaseModel):
+    """Without an API key only ``status``; with one, everything."""
+
     status: Literal["ok", "degraded"]
-    version: str
-    database: DatabaseHealth
-    redis: RedisHealth
+    version: Optional[str] = None
+    database: Optional[DatabaseHealth] = None
+    redis: Optional[RedisHealth] = None

@@ -7,11 +7,11 @@ schemas.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from .common import ORMModel
+from .common import INT32_MAX, ORMModel
 from .studies import finite_or_none
 
 __all__ = ["ModelCreate", "ModelPublic", "ModelDetailPublic", "ModelsPublic"]
@@ -25,7 +25,7 @@ class ModelCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: Optional[str] = Field(None, max_length=200, description="Display name; default 'dfsm of datasets ...'.")
-    dataset_ids: list[int] = Field(..., min_length=1, max_length=100,
+    dataset_ids: list[Annotated[int, Field(ge=1, le=INT32_MAX)]] = Field(..., min_length=1, max_length=100,
                                    description="Ids of the team's datasets whose files are the training runs "
                                                "(every file of each, in upload order).",
                                    json_schema_extra={"example": [1]})
@@ -42,7 +42,7 @@ class ModelPublic(ORMModel):
     error: Optional[str] = Field(None, description="Why the fit failed (names the file and the channel when the "
                                                    "data was the problem).")
     attempts: int = Field(description="Times the fit was lost with its worker and retried.")
-    dataset_ids: list[int] = Field(description="The datasets the model is fitted on (empty for a model a study "
+    dataset_ids: list[Annotated[int, Field(ge=1, le=INT32_MAX)]] = Field(description="The datasets the model is fitted on (empty for a model a study "
                                                "fitted on its own HF runs).")
     study_id: Optional[int] = Field(None, description="The study that fitted it (models fitted by a study).")
     spec: dict[str, Any] = Field(description="What was asked: dataset_ids, fit (the FitSpec fields given), the "

@@ -17,7 +17,7 @@ import math
 from datetime import datetime
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .common import ORMModel
 
@@ -56,6 +56,8 @@ _EXAMPLE_SPEC = {
 
 class StudyCreate(BaseModel):
     """A study to run: its specification (the same document as a ``dfsm run`` YAML file)."""
+
+    model_config = ConfigDict(extra="forbid")
 
     spec: dict[str, Any] = Field(..., description="Study specification (see dfsm_core.studies: name, kind, fidelity, "
                                                   "variables, objectives, constraints, load_cases, hf, controller, "

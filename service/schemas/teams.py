@@ -4,7 +4,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Optional
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from .common import ORMModel
 
@@ -31,6 +31,8 @@ class ApiKeysPublic(ORMModel):
 
 
 class ApiKeyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
     label: Optional[str] = Field(None, max_length=100, description="What the key is for.")
 
 

@@ -206,3 +206,13 @@ def row_counts(engine, *tables: str) -> dict[str, int]:
 def stored_files(root: Path) -> list[Path]:
     """Every file under an artifact folder, staging included (must be empty after a refusal)."""
     return sorted(p for p in Path(root).rglob("*") if p.is_file()) if Path(root).exists() else []
+
+
+def problem(r) -> dict:
+    """``{"detail": ...}`` of an error response, after checking it is RFC 9457 problem details
+    (media type, ``type``, ``title``, ``status`` equal to the response's code)."""
+    assert r.headers["content-type"].startswith("application/problem+json"), r.headers["content-type"]
+    body = r.json()
+    assert body["type"] == "about:blank" and body["status"] == r.status_code and body["title"], body
+    assert isinstance(body["detail"], str), body
+    return {"detail": body["detail"]}

@@ -14,7 +14,7 @@ import pytest
 from dfsm_core.io import read_run
 from service.artifacts import ArtifactStore
 
-from .conftest import row_counts, stored_files
+from .conftest import TEST_PEPPER, row_counts, stored_files, problem
 
 UNAUTHORIZED = {"detail": "Invalid or missing API key"}
 
@@ -53,7 +53,7 @@ def test_missing_or_invalid_key_is_401(client, make_team):
                              ("get", "/v1/teams/me")):
             r = getattr(client, method)(path, headers=headers)
             assert r.status_code == 401, (headers, path)
-            assert r.json() == UNAUTHORIZED
+            assert problem(r) == UNAUTHORIZED
             assert r.headers["www-authenticate"] == "Bearer"
     assert client.get("/v1/teams/me", headers=team.headers).json()["name"] == "acme"
 
@@ -71,7 +71,7 @@ def test_keys_can_be_issued_and_revoked_over_http(client, make_team):
     assert client.get("/v1/teams/me", headers=new_headers).status_code == 401
     other = make_team("other")
     r = client.delete(f"/v1/teams/me/keys/{listed['data'][0]['id']}", headers=other.headers)
-    assert (r.status_code, r.json()) == (404, {"detail": "API key not found"})
+    assert (r.status_code, problem(r)) == (404, {"detail": "API key not found"})
 
 
 # ------------------------------------------------------------------ upload, list, get
@@ -120,11 +120,11 @@ def test_list_paginates(client, make_team):
     assert page["count"] == 3 and [d["id"] for d in page["data"]] == [ids[1]]
     assert [d["id"] for d in client.get("/v1/datasets", headers=team.headers).json()["data"]] == ids[::-1]
     r = client.get("/v1/datasets?limit=0", headers=team.headers)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "limit"]
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "limit"
     r = client.get("/v1/datasets?offset=-1", headers=team.headers)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "offset"]
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "offset"
     r = client.get("/v1/datasets/abc", headers=team.headers)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["path", "dataset_id"]
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "dataset_id"
 
 
 def test_another_teams_dataset_is_not_found(client, make_team):
@@ -134,7 +134,7 @@ def test_another_teams_dataset_is_not_found(client, make_team):
     ds_id = r.json()["id"]
     for team, path in ((b, f"/v1/datasets/{ds_id}"), (a, f"/v1/datasets/{ds_id + 1000}")):
         r = client.get(path, headers=team.headers)
-        assert (r.status_code, r.json()) == (404, {"detail": "Dataset not found"})
+        assert (r.status_code, problem(r)) == (404, {"detail": "Dataset not found"})
     assert client.get("/v1/datasets", headers=b.headers).json() == {"data": [], "count": 0}
     assert client.get(f"/v1/datasets/{ds_id}", headers=a.headers).status_code == 200
 
@@ -149,7 +149,7 @@ def test_truncated_outb_is_422_and_nothing_is_stored(client, settings, make_team
     # a good file first: it must not be left behind either
     files = [("files", ("U12_S12001.outb", full)), ("files", ("U12_cut.outb", truncated))]
     r = client.post("/v1/datasets", headers=team.headers, files=files)
-    assert (r.status_code, r.json()) == (422, {"detail": expected})
+    assert (r.status_code, problem(r)) == (422, {"detail": expected})
     assert str(settings.artifact_dir) not in r.text, "no server path in the message"
     _assert_nothing_stored(client, settings)
 
@@ -161,7 +161,7 @@ def test_unknown_signal_is_422_naming_the_file_and_channel(client, settings, mak
         expected = _expected_dfsm_message(tmp_path, "run.csv", content, [s for s in signals.split(",")])
         r = client.post("/v1/datasets", headers=team.headers, files={"files": ("run.csv", content)},
                         data={"signals": signals})
-        assert (r.status_code, r.json()) == (422, {"detail": expected})
+        assert (r.status_code, problem(r)) == (422, {"detail": expected})
         detail = r.json()["detail"]
         assert detail.startswith("run.csv: ") and signals.split(",")[1] in detail
         _assert_nothing_stored(client, settings)
@@ -173,7 +173,7 @@ def test_nan_in_a_csv_is_422_naming_the_file_and_channel(client, settings, make_
     expected = _expected_dfsm_message(tmp_path, "bad.csv", content)
     r = client.post("/v1/datasets", headers=team.headers,
                     files=[("files", ("good.csv", _csv())), ("files", ("bad.csv", content))])
-    assert (r.status_code, r.json()) == (422, {"detail": expected})
+    assert (r.status_code, problem(r)) == (422, {"detail": expected})
     assert r.json()["detail"].startswith("bad.csv: channel 'GenSpeed'") and "non-finite" in r.json()["detail"]
     _assert_nothing_stored(client, settings)
 
@@ -192,7 +192,7 @@ def test_oversized_upload_is_413_naming_the_limit(db_url, tmp_path, make_team, s
         body = _csv(rows=size // 25)
         assert len(body) > size
         r = client.post("/v1/datasets", headers=team.headers, files={"files": ("big.csv", body)})
-        assert (r.status_code, r.json()) == (413, {
+        assert (r.status_code, problem(r)) == (413, {
             "detail": "Upload too large: the files of one request may total at most 1 kB (DFSM_MAX_UPLOAD_BYTES=1000)"})
         _assert_nothing_stored(client, settings)
         small = client.post("/v1/datasets", headers=team.headers, files={"files": ("s.csv", _csv(rows=10))})
@@ -221,11 +221,11 @@ def test_malformed_requests_are_clear_4xx(client, settings, make_team, tmp_path)
     for kwargs, code, detail in cases:
         r = client.post("/v1/datasets", headers=h, **kwargs)
         assert r.status_code == code, (kwargs, r.text)
-        assert r.json() == {"detail": detail}
+        assert problem(r) == {"detail": detail}
         _assert_nothing_stored(client, settings)
     r = client.post("/v1/datasets", headers={**h, "Content-Type": "multipart/form-data; boundary=zzz"},
                     content=b'--zzz\r\nContent-Disposition: form-data; name="files"; filename="a.csv"\r\n\r\nTime,')
-    assert (r.status_code, r.json()) == (422, {
+    assert (r.status_code, problem(r)) == (422, {
         "detail": "the multipart/form-data body ended inside a file part (incomplete upload)"})
     _assert_nothing_stored(client, settings)
 
@@ -234,7 +234,7 @@ def test_mixed_openfast_and_table_files_are_refused(client, settings, make_team,
     team = make_team("acme")
     files = [("files", ("a.csv", _csv())), ("files", ("s.out", (openfast_dir / "smoke_U12_steady.out").read_bytes()))]
     r = client.post("/v1/datasets", headers=team.headers, files=files)
-    assert (r.status_code, r.json()) == (422, {"detail": (
+    assert (r.status_code, problem(r)) == (422, {"detail": (
         "a dataset holds either OpenFAST outputs (.outb/.out) or tables (.csv/.parquet), not both; "
         "upload them as two datasets")})
     _assert_nothing_stored(client, settings)
@@ -251,8 +251,13 @@ def test_parquet_tables_are_datasets_of_kind_csv(client, make_team):
 
 
 # ------------------------------------------------------------------ health and docs
-def test_health_reports_database_schema_and_redis(client, db_url, tmp_path, backend):
-    r = client.get("/v1/health")
+def test_health_reports_database_schema_and_redis(client, db_url, tmp_path, backend, make_team):
+    r = client.get("/v1/health")  # without a key: only ok / not ok
+    assert (r.status_code, r.json()) == (200, {"status": "ok"})
+    r = client.get("/v1/health", headers={"Authorization": "Bearer dfsm_not_a_key_of_anyone_at_all"})
+    assert (r.status_code, r.json()) == (200, {"status": "ok"})
+    team = make_team("healthy")
+    r = client.get("/v1/health", headers=team.headers)
     assert r.status_code == 200
     body = r.json()
     assert body["status"] == "ok" and body["version"]
@@ -266,13 +271,17 @@ def test_health_reports_database_schema_and_redis(client, db_url, tmp_path, back
     from service.config import Settings
 
     for redis_url, code in (("redis://127.0.0.1:6379/0", 200), ("redis://127.0.0.1:1/0", 503)):
-        s = Settings(database_url=db_url, artifact_dir=tmp_path / "a", api_key_pepper="p" * 20, env="test",
+        s = Settings(database_url=db_url, artifact_dir=tmp_path / "a", api_key_pepper=TEST_PEPPER, env="test",
                      redis_url=redis_url)
         with TestClient(create_app(s)) as c:
             r = c.get("/v1/health")
             assert r.status_code == code, r.text
-            assert r.json()["redis"]["ok"] is (code == 200)
-            assert r.json()["status"] == ("ok" if code == 200 else "degraded")
+            if code == 503:
+                assert problem(r) == {"detail": "not ok"} and "health" not in r.json(), "nothing more without a key"
+            r = c.get("/v1/health", headers=team.headers)
+            report = r.json() if code == 200 else r.json()["health"]
+            assert report["redis"]["ok"] is (code == 200)
+            assert report["status"] == ("ok" if code == 200 else "degraded")
 
 
 def test_openapi_documents_the_upload_form(client):

@@ -19,7 +19,7 @@ from service.config import Settings
 from service.db import repository as repo
 from service.db.session import session_scope
 
-from .conftest import TEST_PEPPER
+from .conftest import TEST_PEPPER, problem
 
 UNAUTHORIZED = {"detail": "Invalid or missing API key"}
 SPEC = {
@@ -81,7 +81,7 @@ def test_read_routes_refuse_bad_and_revoked_keys_at_once(client, make_team, sess
     for url in _read_urls(sid, eid):
         for headers in bad:
             r = client.get(url, headers=headers)
-            assert (r.status_code, r.json()) == (401, UNAUTHORIZED), (url, headers)
+            assert (r.status_code, problem(r)) == (401, UNAUTHORIZED), (url, headers)
             assert r.headers["www-authenticate"] == "Bearer"
     assert client.get(f"/v1/studies/{sid}", headers=team.headers).status_code == 200
 

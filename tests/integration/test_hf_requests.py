@@ -24,7 +24,7 @@ from sqlalchemy import select
 
 from service.db.models import Evaluation, HFRequest
 
-from .conftest import TEST_PEPPER, row_counts, stored_files
+from .conftest import TEST_PEPPER, row_counts, stored_files, problem
 from .test_worker import api, redis_prefix, stack, workers  # noqa: F401 - fixtures of the Celery test
 
 EXTERNAL = {
@@ -127,7 +127,7 @@ def test_external_study_waits_for_uploads_resumes_and_finishes(client, settings,
     assert client.get(f"/v1/studies/{sid}/hf-requests", headers=h).json()["count"] == 1
     assert client.get("/v1/hf-requests?status=done", headers=h).json() == {"data": [], "count": 0}
     r = client.get("/v1/hf-requests?status=late", headers=h)
-    assert (r.status_code, r.json()) == (422, {"detail": "HF request status must be one of pending, uploaded, done; "
+    assert (r.status_code, problem(r)) == (422, {"detail": "HF request status must be one of pending, uploaded, done; "
                                                          "got 'late'"})
     # no HF work runs for it: the rows wait
     time.sleep(0.5)
@@ -288,7 +288,7 @@ def test_oversized_upload_is_413_and_stores_nothing(db_url, tmp_path, make_team,
         req = pending_request(client, team.headers, sid)
         before = snapshot(client, settings, req["id"])
         r = client.post(req["results_url"], headers=team.headers, files=answer_files(req, openfast_dir))
-        assert (r.status_code, r.json()) == (413, {
+        assert (r.status_code, problem(r)) == (413, {
             "detail": "Upload too large: the files of one request may total at most 5 MB "
                       "(DFSM_MAX_UPLOAD_BYTES=5000000)"})
         assert snapshot(client, settings, req["id"]) == before
@@ -305,15 +305,15 @@ def test_another_teams_hf_requests_are_404(client, settings, external_study, mak
                             ("get", f"/v1/hf-requests/{req['id']}/bundle", {}),
                             ("post", f"/v1/hf-requests/{req['id']}/results", {"files": answer_files(req, openfast_dir)})]:
         r = getattr(client, method)(url, headers=b, **kw)
-        assert (r.status_code, r.json()) == (404, NOT_FOUND), url
+        assert (r.status_code, problem(r)) == (404, NOT_FOUND), url
         missing = url.replace(f"/hf-requests/{req['id']}", "/hf-requests/999999")
         r = getattr(client, method)(missing, headers=team.headers, **kw)
-        assert (r.status_code, r.json()) == (404, NOT_FOUND), missing
+        assert (r.status_code, problem(r)) == (404, NOT_FOUND), missing
         assert getattr(client, method)(url, **kw).status_code == 401
     r = client.get(f"/v1/studies/{sid}/hf-requests", headers=b)
-    assert (r.status_code, r.json()) == (404, {"detail": "Study not found"})
+    assert (r.status_code, problem(r)) == (404, {"detail": "Study not found"})
     r = client.get(f"/v1/hf-requests?study_id={sid}", headers=b)
-    assert (r.status_code, r.json()) == (404, {"detail": "Study not found"})
+    assert (r.status_code, problem(r)) == (404, {"detail": "Study not found"})
     assert client.get("/v1/hf-requests", headers=b).json() == {"data": [], "count": 0}
     assert client.get("/v1/hf-requests?status=pending", headers=b).json() == {"data": [], "count": 0}
     assert snapshot(client, settings, req["id"]) == before, "the other team's attempts changed nothing"
@@ -453,7 +453,7 @@ def test_openfast_spec_problems_are_422_naming_the_field(client, make_team, tmp_
          "hf.executable: only with backend 'openfast'; this study's backend is 'external'"),
     ]:
         r = client.post("/v1/studies", json={"spec": {**base, "hf": hf}}, headers=h)
-        assert (r.status_code, r.json()) == (422, {"detail": detail}), hf
+        assert (r.status_code, problem(r)) == (422, {"detail": detail}), hf
     assert row_counts(client.app.state.db.engine, "studies") == {"studies": 0}
 
 

@@ -22,7 +22,7 @@ from workers.dispatch import RecordingDispatcher
 from workers.model_fits import run_model_fit, sweep_models
 from workers.runner import Context
 
-from .conftest import row_counts
+from .conftest import row_counts, problem
 
 TERMINAL = ("done", "failed")
 TRAINING = ("U12_S12001.outb", "U14_S14001.outb", "U16_S16001.outb")
@@ -164,7 +164,7 @@ def test_file_is_409_until_the_model_is_done(client, make_team):
     mid = r.json()["id"]
     assert rec.calls == [("fit_model", mid)], "the job is sent once, after the commit"
     r = client.get(f"/v1/models/{mid}/file", headers=team.headers)
-    assert (r.status_code, r.json()) == (409, {"detail": f"model {mid} is queued: its file can be downloaded once "
+    assert (r.status_code, problem(r)) == (409, {"detail": f"model {mid} is queued: its file can be downloaded once "
                                                           f"the fit is done (poll GET /v1/models/{mid})"})
 
 
@@ -215,10 +215,10 @@ def test_another_teams_model_is_not_found_on_every_endpoint(client, make_team):
     for team, i in ((b, mid), (a, mid + 1000)):
         for path in (f"/v1/models/{i}", f"/v1/models/{i}/file"):
             r = client.get(path, headers=team.headers)
-            assert (r.status_code, r.json()) == (404, {"detail": "Model not found"}), (team.name, path)
+            assert (r.status_code, problem(r)) == (404, {"detail": "Model not found"}), (team.name, path)
     assert client.get("/v1/models", headers=b.headers).json() == {"data": [], "count": 0}
     r = client.post("/v1/models", headers=b.headers, json={"dataset_ids": [ds["id"]]})
-    assert (r.status_code, r.json()) == (404, {"detail": f"Dataset not found (dataset_ids[0]: {ds['id']})"})
+    assert (r.status_code, problem(r)) == (404, {"detail": f"Dataset not found (dataset_ids[0]: {ds['id']})"})
     assert client.get(f"/v1/models/{mid}", headers=a.headers).status_code == 200
     assert client.get("/v1/models", headers=a.headers).json()["count"] == 1
 
@@ -233,9 +233,9 @@ def test_list_paginates_newest_first(client, make_team):
     assert page["count"] == 3 and [m["id"] for m in page["data"]] == [ids[1]]
     assert [m["id"] for m in client.get("/v1/models", headers=team.headers).json()["data"]] == ids[::-1]
     r = client.get("/v1/models?limit=0", headers=team.headers)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "limit"]
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "limit"
     r = client.get("/v1/models/abc", headers=team.headers)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["path", "model_id"]
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "model_id"
 
 
 # ------------------------------------------------------------------ a lost worker

@@ -18,7 +18,7 @@ import pytest
 from service.db import repository as repo
 from service.db.session import session_scope
 
-from .conftest import row_counts
+from .conftest import row_counts, problem
 
 TINY = {
     "name": "tiny_mf",
@@ -200,7 +200,7 @@ def test_ccd_study_writes_its_pareto_front(client, make_team):
         assert not any(b[0] <= a[0] and b[1] <= a[1] and b != a for b in values)
     assert body["progress"]["ccd"]["designs"] == [48.0, 51.75]
     r = client.get(f"/v1/studies/{sid}/optimum", headers=h)
-    assert (r.status_code, r.json()) == (404, {"detail": "Study is multi-objective: its result is the Pareto front "
+    assert (r.status_code, problem(r)) == (404, {"detail": "Study is multi-objective: its result is the Pareto front "
                                                          f"(GET /v1/studies/{sid}/pareto)"})
 
 
@@ -233,21 +233,21 @@ def test_bad_spec_is_422_naming_the_field_and_stores_nothing(client, make_team, 
     body = json.dumps({"spec": {**copy.deepcopy(TINY), **change}})
     r = client.post("/v1/studies", content=body, headers={**team.headers, "Content-Type": "application/json"})
     assert r.status_code == 422, r.text
-    assert r.json() == {"detail": detail}
+    assert problem(r) == {"detail": detail}
     assert row_counts(client.app.state.db.engine, "studies", "evaluations") == {"studies": 0, "evaluations": 0}
 
 
 def test_malformed_bodies_are_422(client, make_team):
     h = make_team("acme").headers
     r = client.post("/v1/studies", json={"name": "x"}, headers=h)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "spec"]
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "spec"
     r = client.post("/v1/studies", json={"spec": ["not", "a", "mapping"]}, headers=h)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "spec"]
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "spec"
     r = client.post("/v1/studies", json={"spec": {**TINY, "kind": "ccd"}}, headers=h)
-    assert (r.status_code, r.json()) == (422, {"detail": "objectives: a ccd study needs at least 2 objectives; got 1"})
+    assert (r.status_code, problem(r)) == (422, {"detail": "objectives: a ccd study needs at least 2 objectives; got 1"})
     r = client.get("/v1/studies?status=sleeping", headers=h)
     assert r.status_code == 422
-    assert r.json() == {"detail": "study status must be one of queued, running, awaiting_hf, done, failed, "
+    assert problem(r) == {"detail": "study status must be one of queued, running, awaiting_hf, done, failed, "
                                   "cancelled; got 'sleeping'"}
     assert row_counts(client.app.state.db.engine, "studies") == {"studies": 0}
 
@@ -282,13 +282,13 @@ def test_other_teams_ids_are_404_everywhere(client, make_team):
     eval_urls = [("get", f"/v1/evaluations/{eid}"), ("get", f"/v1/evaluations/{eid}/timeseries")]
     for method, url in study_urls:
         r = getattr(client, method)(url, headers=b.headers)
-        assert (r.status_code, r.json()) == (404, STUDY_NOT_FOUND), url
+        assert (r.status_code, problem(r)) == (404, STUDY_NOT_FOUND), url
         missing = url.replace(f"/studies/{sid}", "/studies/999999")
         r = getattr(client, method)(missing, headers=a.headers)
-        assert (r.status_code, r.json()) == (404, STUDY_NOT_FOUND), missing
+        assert (r.status_code, problem(r)) == (404, STUDY_NOT_FOUND), missing
     for method, url in eval_urls:
         r = getattr(client, method)(url, headers=b.headers)
-        assert (r.status_code, r.json()) == (404, EVALUATION_NOT_FOUND), url
+        assert (r.status_code, problem(r)) == (404, EVALUATION_NOT_FOUND), url
     assert client.get("/v1/studies", headers=b.headers).json() == {"data": [], "count": 0}
     assert client.get("/v1/evaluations", headers=b.headers).json() == {"data": [], "count": 0}
     # the owner sees everything; nothing of it changed by the other team's attempts
@@ -299,7 +299,7 @@ def test_other_teams_ids_are_404_everywhere(client, make_team):
     assert client.get(f"/v1/evaluations/{eid}/timeseries", headers=a.headers).json()["signals"] == {
         "gen_speed": [1.0] * 5}
     r = client.get(f"/v1/studies/{sid}/optimum", headers=a.headers)
-    assert (r.status_code, r.json()) == (404, {"detail": "Study is queued: the optimum is available once it is done"})
+    assert (r.status_code, problem(r)) == (404, {"detail": "Study is queued: the optimum is available once it is done"})
     for method, url in study_urls + eval_urls:
         assert getattr(client, method)(url).status_code == 401
 
@@ -321,7 +321,7 @@ def test_cancel_then_resume_finishes_with_the_same_optimum(client, make_team, re
     n_ev = client.get(f"/v1/studies/{sid}/evaluations", headers=h).json()["count"]
     assert n_it < len(reference.history)
     r = client.get(f"/v1/studies/{sid}/optimum", headers=h)
-    assert (r.status_code, r.json()) == (404, {"detail": "Study was cancelled before it finished: it has no optimum"})
+    assert (r.status_code, problem(r)) == (404, {"detail": "Study was cancelled before it finished: it has no optimum"})
     time.sleep(0.5)
     assert executor.idle
     assert client.get(f"/v1/studies/{sid}/iterations", headers=h).json()["count"] == n_it
@@ -339,7 +339,7 @@ def test_cancel_then_resume_finishes_with_the_same_optimum(client, make_team, re
 
     r = client.post(f"/v1/studies/{sid}/resume", headers=h)
     assert r.status_code == 409
-    assert r.json() == {"detail": f"study {sid} is done; only a cancelled or failed study can be resumed"}
+    assert problem(r) == {"detail": f"study {sid} is done; only a cancelled or failed study can be resumed"}
     assert client.post(f"/v1/studies/{sid}/cancel", headers=h).json()["status"] == "done", "a finished study stays"
 
 
@@ -362,6 +362,6 @@ def test_a_failing_initial_point_fails_the_study_with_a_reason(client, make_team
     assert ev["state"] == "failed" and ev["metrics"] is None and ev["has_timeseries"] is False
     assert ev["reason"].startswith("controller tuning failed: x_c[0] omega_pc = 0.4 [rad/s]")
     r = client.get(f"/v1/studies/{sid}/optimum", headers=h)
-    assert (r.status_code, r.json()) == (404, {"detail": f"Study failed: it has no optimum ({body['error']})"})
-    assert client.get(f"/v1/evaluations/{ev['id']}/timeseries", headers=h).json() == {
+    assert (r.status_code, problem(r)) == (404, {"detail": f"Study failed: it has no optimum ({body['error']})"})
+    assert problem(client.get(f"/v1/evaluations/{ev['id']}/timeseries", headers=h)) == {
         "detail": "Time series not found"}
