@@ -31,6 +31,7 @@ from scipy.linalg import expm
 
 from . import _kernels as K
 from ._validation import DataError, DFSMError, DimensionError
+from .cancel import CHUNK_STEPS, checkpoint, current_check
 from .control.base import Commands, Controller, Measurements
 from .dfsm import DFSM
 from .timeseries import TimeSeries
@@ -291,7 +292,7 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
              t0: float = 0.0, init: Mapping[str, np.ndarray] | None = None,
              record: tuple[str, ...] | None = None,
              progress: Callable[[float], None] | None = None,
-             engine: str = "auto") -> SimResult:
+             engine: str = "auto", should_stop: Callable[[], bool] | None = None) -> SimResult:
     """Simulate ``n`` closed loops over the environment time series.
 
     Parameters
@@ -321,6 +322,11 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
         results as the generic loop); every other combination runs the generic loop, which
         calls ``plant.advance``, ``plant.outputs`` and ``controller.step`` per step.
         ``"generic"`` always runs the generic loop.
+    should_stop : callable, optional
+        Cancel check (:mod:`dfsm_core.cancel`), combined with the one of an enclosing
+        :func:`~dfsm_core.cancel.cancel_scope`: asked every 256 steps of the generic loop and at
+        each chunk boundary (at most :data:`~dfsm_core.cancel.CHUNK_STEPS` steps) of the
+        compiled loops; ``True`` raises :class:`~dfsm_core.cancel.Cancelled`.
 
     Returns
     -------
@@ -364,12 +370,17 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
     t_wall = _time.perf_counter()
     every = max(1, n_t // 20)
     fused = _fused_kind(plant, controller, engine, n)
+    stop = current_check(should_stop)
+    checkpoint(stop, "the simulation")
     if fused is not None:
         _run_fused(fused, plant, controller, out, names, rec_block, time, cmd,
-                   tuple(rows[k] for k in (plant_wind_name, "wave", "wind")), dt, failed_at, progress, every)
+                   tuple(rows[k] for k in (plant_wind_name, "wave", "wind")), dt, failed_at, progress, every,
+                   stop)
     else:
         last_good = {k: np.array(v, dtype=float, copy=True) for k, v in out.items()}
         for k in range(n_t - 1):
+            if stop is not None and k % 256 == 255:
+                checkpoint(stop, "the simulation")
             plant.advance(dt, pw[:, k], wave[:, k], cmd.gen_torque, cmd.pitch)
             out = plant.outputs()
             failed = plant.failed()
@@ -418,7 +429,7 @@ def _fused_kind(plant, controller, engine: str, n: int) -> str | None:
 
 def _run_fused(kind: str, plant: DFSMPlant, controller, out: Mapping[str, np.ndarray], names, rec_block,
                time: np.ndarray, cmd: Commands, env_rows, dt: float, failed_at: np.ndarray,
-               progress, every: int) -> None:
+               progress, every: int, stop: Callable[[], bool] | None = None) -> None:
     """Steps 1 .. n_t - 1 of :func:`simulate` in a compiled loop (after the resets and step 0).
 
     Same order and arithmetic as the generic loop: advance with the held commands, check,
@@ -454,11 +465,12 @@ def _run_fused(kind: str, plant: DFSMPlant, controller, out: Mapping[str, np.nda
                   kinds, idxs, gs_kind, gs_idx, float(plant.gearbox_ratio), rec_sig, meas_sig, rec_block,
                   np.empty(plant._CDyT.shape[1]), np.empty((1, plant._CDyT.shape[2])))
     state = (X, S_plant, CMD, msig, failed, fail_k, codes, err)
-    bounds = list(range(every, n_t - 1, every)) + [n_t - 1] if progress else [n_t - 1]
+    bounds = _chunk_bounds(n_t, every if progress else None, CHUNK_STEPS if stop is not None else None)
     k0 = 0
     if kind == "fast":
         kd = controller._kd
         for k1 in bounds:
+            checkpoint(stop, "the simulation")
             K.run_dfsm_fast(k0, k1, time, pw, wave, hw, *state, *plant_args, *kd)
             if (err >= 0).any():
                 break
@@ -472,6 +484,7 @@ def _run_fused(kind: str, plant: DFSMPlant, controller, out: Mapping[str, np.nda
         counts[:, 2] = -1
         try:
             for k1 in bounds:
+                checkpoint(stop, "the simulation")
                 for i, (fn, args) in enumerate(targets):
                     K.run_dfsm_discon(fn, args, i, k0, k1, time, float(controller.dt), pw, wave, hw, *state,
                                       controller._azimuth, controller._swap, controller._fail, counts[i],
@@ -503,6 +516,17 @@ def _run_fused(kind: str, plant: DFSMPlant, controller, out: Mapping[str, np.nda
         failed_at[i] = time[fail_k[i]]
         plant.reasons[i] = plant._reason(int(codes[i]), int(i))
     plant._failed = failed
+
+
+def _chunk_bounds(n_t: int, every: int | None, chunk: int | None) -> list[int]:
+    """End steps of the compiled loop's chunks: the progress points (every ``every`` steps)
+    and, with a cancel check, at least every ``chunk`` steps; always ending at ``n_t - 1``."""
+    ends = set()
+    if every:
+        ends.update(range(every, n_t - 1, every))
+    if chunk:
+        ends.update(range(chunk, n_t - 1, chunk))
+    return sorted(ends) + [n_t - 1]
 
 
 def recorded_state(model: DFSM, ts: TimeSeries, k: int = 0) -> np.ndarray:

@@ -23,12 +23,6 @@ DFSM_MAX_BODY_BYTES       ``1000000`` (1 MB)                   any other request
 DFSM_API_KEY_PEPPER       ``changethis`` (placeholder)         secret mixed into key hashes;
                                                                outside development at least 32
                                                                characters, not a placeholder
-DFSM_TEAM_MAX_RUNNING     ``2``                                studies of one team that run at
-                                                               once (started, not finished); the
-                                                               others wait ``queued``
-DFSM_TEAM_MAX_QUEUED_HF   ``8``                                HF tasks of one team in the
-                                                               queues at once; the rest of a
-                                                               fan-out is sent as they finish
 DFSM_DB_POOL_SIZE         ``10``                               PostgreSQL connections an API
                                                                process keeps open
 DFSM_DB_MAX_OVERFLOW      ``30``                               extra connections it may open
@@ -50,10 +44,8 @@ The API key pepper is refused when it is a known placeholder outside ``DFSM_ENV=
 compared without surrounding blanks and case). Changing the pepper invalidates every issued
 API key.
 
-The per-team limits keep one team from taking every worker: a team's studies beyond
-``DFSM_TEAM_MAX_RUNNING`` stay ``queued`` (the sweeper starts them as others finish), and a
-study sends at most ``DFSM_TEAM_MAX_QUEUED_HF`` HF tasks of its team to the queue at once
-(counting the team's HF rows already running), the rest as the first ones finish.
+The per-team concurrency limits (``DFSM_TEAM_MAX_RUNNING``, ``DFSM_TEAM_MAX_QUEUED_HF``) are
+settings of the workers, which enforce them: :mod:`workers.config`.
 """
 from __future__ import annotations
 
@@ -121,9 +113,6 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(200_000_000, gt=0, description="Total file bytes accepted per upload request.")
     max_body_bytes: int = Field(1_000_000, gt=0, description="Largest request body other than an upload (JSON); "
                                                              "a larger one is 413 before it is parsed.")
-    team_max_running: int = Field(2, ge=1, description="Studies of one team running at once (started and not "
-                                                       "finished); the others wait queued.")
-    team_max_queued_hf: int = Field(8, ge=1, description="HF tasks of one team queued or running at once.")
     db_pool_size: int = Field(10, ge=1, description="PostgreSQL connections an API process keeps in its pool.")
     db_max_overflow: int = Field(30, ge=0, description="Connections beyond the pool opened under a burst, closed "
                                                        "when returned.")

@@ -25,6 +25,14 @@ DFSM_REDISPATCH_AFTER_S         derived   a study waiting on HF rows with nothin
 DFSM_KICK_AFTER_S               derived   a queued study (or one whose HF rows are all finished)
                                           idle for this long is advanced again (default: the
                                           stale time)
+DFSM_CANCEL_POLL_S              1         how often running LF/HF work asks the database
+                                          whether its study was cancelled [s]; a cancelled
+                                          step stops within about this long (OpenFAST: + 0.5 s)
+DFSM_TEAM_MAX_RUNNING           2         studies of one team running at once (started, not
+                                          finished); a team's further studies wait ``queued``
+                                          and start as its running ones finish
+DFSM_TEAM_MAX_QUEUED_HF         8         HF tasks of one team queued or running at once; the
+                                          rest of a study's fan-out is sent as they finish
 DFSM_REDIS_KEY_PREFIX           unset     prefix of every Redis key (queues, results): several
                                           deployments (or test runs) can share one Redis
 ==============================  ========  =====================================================
@@ -59,6 +67,9 @@ class WorkerSettings(BaseSettings):
     redispatch_after_s: Optional[float] = Field(None, gt=0)
     kick_after_s: Optional[float] = Field(None, gt=0)
     redis_key_prefix: Optional[str] = None
+    cancel_poll_s: float = Field(1.0, gt=0)
+    team_max_running: int = Field(2, ge=1)
+    team_max_queued_hf: int = Field(8, ge=1)
 
     @model_validator(mode="after")
     def _derive(self) -> "WorkerSettings":

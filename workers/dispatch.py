@@ -16,6 +16,12 @@ step needs sent and hands it to a dispatcher *after* the database commit:
                                          part of the control loop, so not in the protocol
 =======================================  =================================================
 
+Re-sent work (the sweeper's) goes through ``send_once(name, *args)``: :class:`CeleryDispatcher`
+sends the message only when no copy of it is still queued. It sets a Redis marker
+``<prefix>dfsm:queued:<name>:<args>`` (``SET NX`` with the visibility timeout as expiry) and
+sends only if the marker was not there; the task deletes the marker when a worker takes the
+message (:func:`taken`). So a study that waits in a busy queue is not sent again every sweep.
+
 :class:`CeleryDispatcher` sends Celery messages (the fan-out is a chord whose callback is
 ``advance`` with an error callback that advances the study too, so a failed header task never
 hangs it). :class:`workers.executor.InProcessExecutor` runs the same functions in-process
@@ -28,7 +34,7 @@ from typing import Protocol, Sequence, runtime_checkable
 
 from .config import CONTROL, HIFI, LOFI
 
-__all__ = ["Dispatcher", "CeleryDispatcher", "RecordingDispatcher"]
+__all__ = ["Dispatcher", "CeleryDispatcher", "RecordingDispatcher", "send_once", "taken", "marker_key"]
 
 logger = logging.getLogger(__name__)
 
@@ -90,6 +96,70 @@ class CeleryDispatcher:
     def fit_model(self, model_id: int) -> None:
         """The fit job of a DFSM model (``POST /v1/models``; :mod:`workers.model_fits`)."""
         self.app.send_task("dfsm.fit_model", args=(int(model_id),), queue=LOFI)
+
+    def _redis(self):
+        r = getattr(self, "_redis_client", None)
+        if r is None:
+            url = str(self.app.conf.broker_url or "")
+            if not url.startswith(("redis://", "rediss://")):
+                return None
+            import redis
+
+            r = self._redis_client = redis.Redis.from_url(url, socket_timeout=5, socket_connect_timeout=5)
+        return r
+
+    def send_once(self, name: str, *args) -> bool:
+        """Send ``name(*args)`` unless a copy sent this way is still queued; True if sent."""
+        r = self._redis()
+        if r is not None:
+            from .config import get_worker_settings
+
+            ttl = max(60, int(get_worker_settings().visibility_timeout_s or 3600))
+            try:
+                if not r.set(marker_key(name, *args), b"1", nx=True, ex=ttl):
+                    logger.debug("%s%s: a copy is still queued; not sent again", name, args)
+                    return False
+            except Exception:  # noqa: BLE001 - Redis trouble: sending twice is harmless, never sending is not
+                logger.warning("could not check the queued marker of %s%s", name, args, exc_info=True)
+        getattr(self, name)(*args)
+        return True
+
+
+def marker_key(name: str, *args) -> str:
+    """The Redis key that says "``name(*args)`` sent by ``send_once`` is still queued"."""
+    from .config import get_worker_settings
+
+    prefix = get_worker_settings().redis_key_prefix or ""
+    return f"{prefix}dfsm:queued:{name}:" + ":".join(str(int(a)) if isinstance(a, (bool, int)) else str(a)
+                                                    for a in args)
+
+
+def taken(app, name: str, *args) -> None:
+    """A worker took the message ``name(*args)``: forget its queued marker (best effort)."""
+    url = str(app.conf.broker_url or "")
+    if not url.startswith(("redis://", "rediss://")):
+        return
+    try:
+        client = _MARKER_CLIENTS.get(url)
+        if client is None:
+            import redis
+
+            client = _MARKER_CLIENTS[url] = redis.Redis.from_url(url, socket_timeout=5, socket_connect_timeout=5)
+        client.delete(marker_key(name, *args))
+    except Exception:  # noqa: BLE001 - the marker expires anyway
+        logger.warning("could not clear the queued marker of %s%s", name, args, exc_info=True)
+
+
+_MARKER_CLIENTS: dict = {}
+
+
+def send_once(dispatcher, name: str, *args) -> None:
+    """``dispatcher.send_once`` where it has one, else the plain call."""
+    fn = getattr(dispatcher, "send_once", None)
+    if fn is not None:
+        fn(name, *args)
+    else:
+        getattr(dispatcher, name)(*args)
 
 
 class RecordingDispatcher:

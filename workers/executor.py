@@ -90,6 +90,15 @@ class InProcessExecutor:
 
         self._put(f"fit_model({model_id})", lambda: run_model_fit(self.ctx, model_id))
 
+    def send_once(self, name: str, *args: Any) -> bool:
+        """``name(*args)`` unless the same task is still in the queue (the sweeper's re-sends)."""
+        label = f"{name}({args[0]})" if args else name
+        with self._cv:
+            if any(queued == label for queued, _ in self._queue):
+                return False
+        getattr(self, name)(*args)
+        return True
+
     # ------------------------------------------------------------------ running
     def _run_one(self, label: str, fn: Callable[[], Any]) -> None:
         try:

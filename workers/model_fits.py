@@ -103,7 +103,7 @@ def _fit(ctx: Any, model_id: int, spec: dict) -> dict:
 
 def run_model_fit(ctx: Any, model_id: int) -> str:
     """Fit model ``model_id`` (see the module docstring); idempotent. Returns what it did."""
-    from .runner import _fault, _Heartbeat
+    from .runner import _fault, _Heartbeat, public_reason
 
     me = f"fit@{ctx.worker}"
     with session_scope(ctx.sessions) as s:
@@ -130,7 +130,7 @@ def run_model_fit(ctx: Any, model_id: int) -> str:
         logger.exception("model %s: fit failed unexpectedly", model_id)
         with session_scope(ctx.sessions) as s:
             repo.finish_model(s, int(model_id), ModelStatus.FAILED.value,
-                              error=f"fit failed: {type(exc).__name__}: {exc}")
+                              error=f"fit failed: {public_reason(exc)}")
         return "failed"
     with session_scope(ctx.sessions) as s:
         stored = repo.finish_model(s, int(model_id), ModelStatus.DONE.value, fit_report=out["report"],

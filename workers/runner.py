@@ -65,6 +65,7 @@ import copy
 import logging
 import math
 import os
+import shutil
 import socket
 import tempfile
 import threading
@@ -73,17 +74,18 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any, Callable, Iterable, Mapping, Optional
 
-from sqlalchemy import select, update
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db import repository as repo
-from service.db.models import EvalFidelity, EvalState, Evaluation, HFRequest, HFRequestStatus, Study, StudyStatus
+from dfsm_core.cancel import Cancelled, PollingCheck, cancel_scope
+from service.db.models import EvalFidelity, EvalState, Evaluation, HFRequest, HFRequestStatus, Study, StudyStatus, Team
 from service.db.session import session_scope
 from service.db.types import utcnow
 
 from .config import WorkerSettings
-from .dispatch import Dispatcher, RecordingDispatcher
+from .dispatch import Dispatcher, RecordingDispatcher, send_once
 from .drivers import Driver, driver_from_state
 from .plans import CaseOutcome, Plan, PlanBuildError, PlanCache
 
@@ -258,6 +260,8 @@ def advance(ctx: Context, study_id: int, redispatch: bool = False) -> str:
             return st.status
         if st.status == RUNNING:
             return "busy"  # a control step or LF work holds it; the sweeper frees a lost claim
+        if st.started_at is None and not _team_has_room(s, st.team_id, study_id, ctx.config.team_max_running):
+            return "held: the team's limit of running studies is reached"  # started when one finishes
         st = repo.claim_study(s, study_id, token, from_statuses=(QUEUED, AWAITING))
         if st is None:
             return "busy"
@@ -275,9 +279,12 @@ def advance(ctx: Context, study_id: int, redispatch: bool = False) -> str:
         raise  # the database: retried (the claim goes stale, the sweeper re-queues the study)
     except Exception as exc:  # noqa: BLE001 - a study that cannot step fails with the reason
         logger.exception("study %s: control step failed", study_id)
-        _fail_study(ctx, study_id, token, f"control step failed: {type(exc).__name__}: {exc}")
+        _fail_study(ctx, study_id, token, f"control step failed: {public_reason(exc)}")
+        _start_held(ctx, snap.team_id)
         return "failed"
     out.replay(ctx.dispatcher)
+    if outcome in TERMINAL or outcome == "claim lost":
+        _start_held(ctx, snap.team_id)
     recheck = getattr(out, "recheck", None)
     if recheck is not None:
         with session_scope(ctx.sessions) as s:
@@ -285,6 +292,45 @@ def advance(ctx: Context, study_id: int, redispatch: bool = False) -> str:
             if rows and all(r.state in (_EV_DONE, _EV_FAILED) for r in rows.values()):
                 ctx.dispatcher.advance(study_id)
     return outcome
+
+
+def public_reason(exc: BaseException) -> str:
+    """What a study's ``error`` says about an exception: its message, without the internal class
+    name (``KeyError: 'x'`` -> ``'x'``), unless the message is empty."""
+    msg = str(exc).strip()
+    if isinstance(exc, KeyError) and msg:
+        return f"missing entry {msg}"
+    return msg or "internal error (see the worker's log)"
+
+
+_ACTIVE = (QUEUED, RUNNING, AWAITING)
+
+
+def _team_has_room(s: Session, team_id: int, study_id: int, limit: int) -> bool:
+    """True when fewer than ``limit`` other studies of the team have started and not finished.
+    The team's row is locked first (PostgreSQL), so two workers cannot both take the last place."""
+    s.execute(select(Team.id).where(Team.id == team_id).with_for_update())
+    n = s.scalar(select(func.count()).select_from(Study).where(
+        Study.team_id == team_id, Study.id != study_id, Study.started_at.is_not(None), Study.status.in_(_ACTIVE)))
+    return int(n or 0) < limit
+
+
+def _start_held(ctx: Context, team_id: int) -> None:
+    """Advance the team's oldest queued studies that never started, as many as have room (the
+    ones :func:`advance` held back for the team's limit)."""
+    try:
+        with session_scope(ctx.sessions) as s:
+            running = s.scalar(select(func.count()).select_from(Study).where(
+                Study.team_id == team_id, Study.started_at.is_not(None), Study.status.in_(_ACTIVE))) or 0
+            room = ctx.config.team_max_running - int(running)
+            ids = list(s.scalars(select(Study.id).where(
+                Study.team_id == team_id, Study.status == QUEUED, Study.started_at.is_(None))
+                .order_by(Study.id).limit(max(0, room)))) if room > 0 else []
+    except SQLAlchemyError:
+        logger.warning("could not look for held studies of team %s (the sweeper will)", team_id, exc_info=True)
+        return
+    for sid in ids:
+        ctx.dispatcher.advance(sid)
 
 
 def _rows_by_id(s: Session, ids: Iterable[int]) -> dict[int, Evaluation]:
@@ -483,9 +529,15 @@ def _wait_hf(ctx: Context, s: Session, study_id: int, token: str, snap: _Snapsho
     else:
         progress.pop("hf_requests", None)
     _persist(ctx, s, study_id, snap, env, changed, driver, plan, progress)
-    send = [i for i in dict.fromkeys(flat) if rows[i].state == _EV_PENDING and (redispatch or i in new_rows)]
+    send = [i for i in dict.fromkeys(flat) if rows[i].state == _EV_PENDING
+            and (redispatch or i in new_rows or rows[i].queued_at is None)]
     if plan.hf_deferred:
         send = []  # answered by uploads, never run here
+    else:
+        send = send[:_hf_room(ctx, s, snap.team_id, exclude=send)]  # the rest is sent as these finish
+        if send:
+            s.execute(update(Evaluation).where(Evaluation.id.in_(send)).values(queued_at=utcnow())
+                      .execution_options(synchronize_session=False))
     if not _release(s, study_id, token, AWAITING):
         return "claim lost"
     if plan.hf_deferred:
@@ -499,6 +551,19 @@ def _wait_hf(ctx: Context, s: Session, study_id: int, token: str, snap: _Snapsho
         # and our release found the study running and could not wake it; look again after the commit
         out.recheck = (study_id, list(flat))
     return f"awaiting {len(flat)} HF row(s), sent {len(send)}"
+
+
+def _hf_room(ctx: Context, s: Session, team_id: int, exclude: Iterable[int] = ()) -> int:
+    """How many more HF tasks the team may have in the queues (``DFSM_TEAM_MAX_QUEUED_HF`` minus
+    its rows running or queued; a row queued longer ago than the redispatch time counts as lost)."""
+    cut = repo.db_now(s) - timedelta(seconds=float(ctx.config.redispatch_after_s))
+    ex = [int(i) for i in exclude]
+    where = [Evaluation.team_id == team_id, Evaluation.backend != _EXTERNAL,
+             (Evaluation.state == _EV_RUNNING) | ((Evaluation.state == _EV_PENDING) & (Evaluation.queued_at > cut))]
+    if ex:
+        where.append(Evaluation.id.not_in(ex))
+    busy = s.scalar(select(func.count()).select_from(Evaluation).where(*where)) or 0
+    return max(0, int(ctx.config.team_max_queued_hf) - int(busy))
 
 
 def open_hf_requests(s: Session, team_id: int, evaluation_ids: Iterable[int]) -> list[HFRequest]:
@@ -701,8 +766,9 @@ def run_lofi(ctx: Context, study_id: int, seq: int) -> str:
             _release(s, study_id, me, QUEUED)
         ctx.dispatcher.advance(study_id)
         return "stale request"
+    stop = PollingCheck(lambda: not _holds(ctx, study_id, me), ctx.config.cancel_poll_s)
     try:
-        with _Heartbeat(ctx, _heartbeat_claim(study_id, me), f"study {study_id} LF work {seq}"):
+        with _Heartbeat(ctx, _heartbeat_claim(study_id, me), f"study {study_id} LF work {seq}"), cancel_scope(stop):
             _fault("lofi", study_id=study_id, kind=pend["kind"])
             if pend["kind"] == "fit":
                 reply = {"seq": seq, "model": _fit(ctx, study_id, snap, env)}
@@ -713,11 +779,15 @@ def run_lofi(ctx: Context, study_id: int, seq: int) -> str:
     except _Abort as exc:
         logger.info("study %s: %s; the sweep stops", study_id, exc)
         return "aborted"
+    except Cancelled:
+        logger.info("study %s: LF work %s stopped: the study was cancelled (or its claim lost)", study_id, seq)
+        return "cancelled"
     except SQLAlchemyError:
         raise
     except Exception as exc:  # noqa: BLE001
         logger.exception("study %s: LF work failed", study_id)
-        _fail_study(ctx, study_id, me, f"low-fidelity work failed: {type(exc).__name__}: {exc}")
+        _fail_study(ctx, study_id, me, f"low-fidelity work failed: {public_reason(exc)}")
+        _start_held(ctx, snap.team_id)
         return "failed"
     env["lf_reply"] = reply
     try:
@@ -733,6 +803,13 @@ def run_lofi(ctx: Context, study_id: int, seq: int) -> str:
         ctx.dispatcher.advance(study_id)
         return "stored"
     return "claim lost"
+
+
+def _holds(ctx: Context, study_id: int, token: str) -> bool:
+    """True while the study is running under the claim ``token`` (not cancelled, not swept)."""
+    with session_scope(ctx.sessions) as s:
+        st = s.scalar(select(Study.status).where(Study.id == study_id, Study.claimed_by == token))
+        return st == RUNNING
 
 
 def _lf_reply(ctx: Context, snap: _Snapshot, env: dict, pend: Mapping) -> Any:
@@ -821,14 +898,45 @@ def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping) ->
 
 
 # ----------------------------------------------------------------------------- hifi
+def _hf_unwanted(ctx: Context, evaluation_id: int, study_id: int) -> bool:
+    """True when no unfinished study wants the row any more: its study finished or was
+    cancelled, and no other study of the team waits on it (the HF cache is shared)."""
+    with session_scope(ctx.sessions) as s:
+        st = s.get(Study, study_id)
+        if st is not None and st.status not in TERMINAL:
+            return False
+        row = s.get(Evaluation, evaluation_id)
+        if row is None:
+            return True
+        return not _studies_waiting_on(s, evaluation_id, row.team_id)
+
+
+def _staging_folder(ctx: Context, stack: contextlib.ExitStack, evaluation_id: int) -> str:
+    """The HF task's work folder: in the artifact store's staging area, named after this worker
+    process (``hifi-<host>-<pid>-<evaluation>-``), so that the sweeper can remove the folder of
+    a killed task (:func:`sweep_staging`)."""
+    if ctx.artifacts is None:
+        return stack.enter_context(tempfile.TemporaryDirectory(prefix="dfsm-hf-"))
+    root = ctx.artifacts.ensure().root / ctx.artifacts.STAGING
+    folder = tempfile.mkdtemp(prefix=f"hifi-{socket.gethostname()}-{os.getpid()}-{evaluation_id}-", dir=root)
+    stack.callback(shutil.rmtree, folder, True)
+    return folder
+
+
 def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = False) -> str:
-    """Run one HF evaluation row (a point at one load case) for ``study_id``; idempotent."""
+    """Run one HF evaluation row (a point at one load case) for ``study_id``; idempotent.
+
+    While it runs, a cancel check (:mod:`dfsm_core.cancel`, asked every ``DFSM_CANCEL_POLL_S``)
+    stops the simulation (or kills OpenFAST) once no unfinished study wants the row; the row
+    then goes back to ``pending`` (not failed: a later study or a resume may want it)."""
     me = f"hifi@{ctx.worker}"
     with session_scope(ctx.sessions) as s:
         try:
             row = repo.get_evaluation(s, evaluation_id)
         except repo.NotFound:
             return "missing"
+        s.execute(update(Evaluation).where(Evaluation.id == evaluation_id, Evaluation.queued_at.is_not(None))
+                  .values(queued_at=None).execution_options(synchronize_session=False))  # the message is taken
         if row.state in (_EV_DONE, _EV_FAILED):
             outcome = "finished already"
             team_id = row.team_id
@@ -840,8 +948,10 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
                 st = repo.get_study(s, study_id)
             except repo.NotFound:
                 st = None
-            if st is None or st.status in TERMINAL:
+            if (st is None or st.status in TERMINAL) and not _studies_waiting_on(s, evaluation_id, row.team_id):
                 return "skipped: the study is gone or finished"  # cooperative cancellation
+            if st is None or st.status in TERMINAL:
+                st = s.get(Study, _studies_waiting_on(s, evaluation_id, row.team_id)[0])
             claimed = repo.claim_evaluation(s, evaluation_id, me)
             if claimed is None:
                 return "busy"  # another worker runs it (or it just finished)
@@ -850,22 +960,23 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
                     copy.deepcopy(claimed.load_case))
     if claimed is not None:
         spec, state, point, load_case = snap
+        stop = PollingCheck(lambda: _hf_unwanted(ctx, evaluation_id, study_id), ctx.config.cancel_poll_s)
         try:
             with _Heartbeat(ctx, lambda s: repo.heartbeat_evaluation(s, evaluation_id, me),
                             f"evaluation {evaluation_id}"):
                 _fault("hifi", evaluation_id=evaluation_id, study_id=study_id)
                 plan = ctx.plans.get(spec, None)
                 with contextlib.ExitStack() as stack:
-                    workdir = (stack.enter_context(ctx.artifacts.staging()) if ctx.artifacts is not None
-                               else stack.enter_context(tempfile.TemporaryDirectory(prefix="dfsm-hf-")))
+                    workdir = _staging_folder(ctx, stack, evaluation_id)
                     try:
-                        result = plan.run_hf_case(point, load_case, workdir=str(workdir))
+                        with cancel_scope(stop):
+                            result = plan.run_hf_case(point, load_case, workdir=str(workdir))
                     except Exception as exc:  # noqa: BLE001 - a simulation error fails this row alone
                         if type(exc).__name__ in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
                             result = CaseOutcome.fail(f"time limit exceeded ({ctx.config.hf_time_limit_s:g} s)")
                         else:
                             logger.warning("evaluation %s failed", evaluation_id, exc_info=True)
-                            result = CaseOutcome.fail(f"{type(exc).__name__}: {exc}")
+                            result = CaseOutcome.fail(public_reason(exc))
                     artifacts = None
                     if ctx.artifacts is not None and (result.series is not None or result.files):
                         from .series_store import store_series
@@ -876,6 +987,12 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
                         for role, path in result.files.items():  # e.g. the OpenFAST output and log
                             if os.path.isfile(path):
                                 artifacts[role] = ctx.artifacts.store_file(path, "hf_outputs")[0]
+        except Cancelled:
+            logger.info("evaluation %s: cancelled (no unfinished study wants it); the row is pending again",
+                        evaluation_id)
+            with session_scope(ctx.sessions) as s:
+                repo.release_evaluation(s, evaluation_id, me)
+            return "cancelled"
         except SQLAlchemyError:
             raise  # the row stays running; its heartbeat stops and the sweeper puts it back
         except Exception as exc:
@@ -884,7 +1001,7 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
             logger.exception("HF task of evaluation %s failed", evaluation_id)
             with session_scope(ctx.sessions) as s:
                 repo.put_evaluation_result(s, evaluation_id, _EV_FAILED,
-                                           reason=f"HF task failed: {type(exc).__name__}: {exc}")
+                                           reason=f"HF task failed: {public_reason(exc)}")
             _notify(ctx, evaluation_id, team_id, study_id, in_chord)
             raise
         with session_scope(ctx.sessions) as s:
@@ -899,11 +1016,25 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
 
 def _notify(ctx: Context, evaluation_id: int, team_id: int, study_id: int, in_chord: bool) -> None:
     """Advance the studies waiting on this row whose rows are all finished (the chord's own study
-    is advanced by the chord callback)."""
+    is advanced by the chord callback), and the team's studies with HF rows never sent for the
+    team's limit of queued HF tasks (a place is free now)."""
     with session_scope(ctx.sessions) as s:
         targets = studies_ready(s, team_id, [evaluation_id], exclude=study_id if in_chord else None)
+        targets += [t for t in _studies_with_unsent_rows(s, team_id) if t not in targets and t != study_id]
     for t in targets:
         ctx.dispatcher.advance(t)
+
+
+def _studies_with_unsent_rows(s: Session, team_id: int) -> list[int]:
+    """The team's studies waiting (``awaiting_hf``) on a pending row no task was sent for."""
+    out = []
+    for st in s.scalars(select(Study).where(Study.team_id == team_id, Study.status == AWAITING)).all():
+        ids = [int(i) for i in (st.progress or {}).get("hf_rows") or []]
+        if ids and s.scalar(select(func.count()).select_from(Evaluation).where(
+                Evaluation.id.in_(ids), Evaluation.state == _EV_PENDING, Evaluation.queued_at.is_(None),
+                Evaluation.backend != _EXTERNAL)):
+            out.append(st.id)
+    return out
 
 
 def on_chord_error(ctx: Context, study_id: int, exc: Any = None) -> None:
@@ -963,10 +1094,49 @@ def sweep(ctx: Context) -> dict:
             continue
         seen.add(call)
         name, *args = call
-        getattr(ctx.dispatcher, name)(*args)
+        send_once(ctx.dispatcher, name, *args)  # never a second copy of a message still queued
+    report["staging_removed"] = sweep_staging(ctx)
     if any(report.values()):
         logger.info("sweeper: %s", {k: v for k, v in report.items() if v})
     return report
+
+
+def sweep_staging(ctx: Context) -> list[str]:
+    """Remove the work folders of HF tasks killed on this host (``hifi-<host>-<pid>-...`` whose
+    process is gone), and any staging folder older than the visibility timeout (no task or
+    upload lives that long). Returns the names removed."""
+    if ctx.artifacts is None:
+        return []
+    root = ctx.artifacts.root / ctx.artifacts.STAGING
+    if not root.is_dir():
+        return []
+    host = socket.gethostname()
+    too_old = time.time() - float(ctx.config.visibility_timeout_s or 86400.0)
+    removed = []
+    for entry in root.iterdir():
+        try:
+            if not entry.is_dir() or entry.is_symlink():
+                continue
+            dead = False
+            parts = entry.name.split("-")
+            if entry.name.startswith(f"hifi-{host}-") and len(parts) >= 4 and parts[-3].isdigit():
+                dead = not _pid_alive(int(parts[-3]))
+            if dead or entry.stat().st_mtime < too_old:
+                shutil.rmtree(entry, ignore_errors=True)
+                removed.append(entry.name)
+        except OSError:
+            continue
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _terminal(s: Session, study_id: int) -> bool:

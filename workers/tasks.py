@@ -78,8 +78,10 @@ _LOFI = _HF if _W.hf_time_limit_s >= _W.lf_time_limit_s else _LF
 
 @app.task(name="dfsm.advance", acks_late=True, ignore_result=True, **_LF)
 def advance_task(study_id: int, redispatch: bool = False) -> str:
+    from .dispatch import taken
     from .runner import advance
 
+    taken(app, "advance", int(study_id), bool(redispatch))
     return advance(context(), int(study_id), bool(redispatch))
 
 
@@ -92,8 +94,11 @@ def lofi_task(study_id: int, seq: int) -> str:
 
 @app.task(name="dfsm.hifi", acks_late=True, ignore_result=False, **_HF)
 def hifi_task(evaluation_id: int, study_id: int, in_chord: bool = False) -> str:
+    from .dispatch import taken
     from .runner import run_hifi
 
+    if not in_chord:
+        taken(app, "hifi", int(evaluation_id), int(study_id))
     return run_hifi(context(), int(evaluation_id), int(study_id), bool(in_chord))
 
 

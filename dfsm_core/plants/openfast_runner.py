@@ -76,15 +76,17 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import time as _time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
 from .._validation import DataError, DFSMError
+from ..cancel import Cancelled, checkpoint, current_check
 from ..loadcases import LoadCase
 
 __all__ = [
@@ -1110,10 +1112,34 @@ def _read_settings(fst: Path) -> dict:
     return out
 
 
+def _kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL the process group started for ``proc`` (OpenFAST and whatever it started), then reap it."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    with contextlib.suppress(Exception):
+        proc.wait(timeout=10)
+
+
+def _wait(proc: subprocess.Popen, time_limit_s: float, stop: Callable[[], bool] | None) -> int:
+    """``proc``'s return code; :class:`subprocess.TimeoutExpired` beyond ``time_limit_s``,
+    :class:`~dfsm_core.cancel.Cancelled` when ``stop`` says so (asked every 0.5 s)."""
+    if stop is None:
+        return proc.wait(timeout=time_limit_s)
+    deadline = _time.monotonic() + time_limit_s
+    while True:
+        left = deadline - _time.monotonic()
+        if left <= 0:
+            raise subprocess.TimeoutExpired(proc.args, time_limit_s)
+        try:
+            return proc.wait(timeout=min(0.5, left))
+        except subprocess.TimeoutExpired:
+            checkpoint(stop, "the OpenFAST run")
+
+
 def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | None = None,
                  time_limit_s: float = 7200.0, *, signals: Iterable[str] | None = None,
                  cleanup: bool = True, version: str | None = None, env: Mapping[str, str] | None = None,
-                 log_lines: int = 40):
+                 log_lines: int = 40, should_stop: Callable[[], bool] | None = None):
     """Run OpenFAST on one input file and read its output.
 
     OpenFAST runs in the folder of ``fst_path`` (its console output goes to
@@ -1142,6 +1168,11 @@ def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | No
         Environment of the process (default: this process's).
     log_lines : int
         Lines of the log quoted in error messages.
+    should_stop : callable, optional
+        Cancel check (:mod:`dfsm_core.cancel`; combined with an enclosing
+        :func:`~dfsm_core.cancel.cancel_scope`'s), asked about every 0.5 s while OpenFAST runs:
+        ``True`` kills the process group and raises :class:`~dfsm_core.cancel.Cancelled`
+        (the case files are kept).
 
     Returns
     -------
@@ -1182,12 +1213,17 @@ def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | No
                                     env=dict(env) if env is not None else None, start_new_session=True)
         except OSError as exc:
             raise OpenFASTError(f"{fst}: cannot start OpenFAST {exe} ({exc.strerror})", fst=str(fst)) from None
+        stop = current_check(should_stop)
         try:
-            rc = proc.wait(timeout=time_limit_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)  # the group of the process started above
-            proc.wait()
+            rc = _wait(proc, time_limit_s, stop)
+        except Cancelled:
+            _kill_group(proc)
+            _update_marker(case_dir, status="failed", error="cancelled")
+            raise
+        except BaseException:  # the time limit, or the caller interrupted (a task's time limit, Ctrl-C)
+            _kill_group(proc)
+            if not isinstance(sys.exc_info()[1], subprocess.TimeoutExpired):
+                raise
             tail = _tail(log_path, log_lines)
             _update_marker(case_dir, status="failed", error=f"time limit {time_limit_s:g} s")
             raise OpenFASTTimeout(

@@ -81,6 +81,7 @@ __all__ = [
     "Evaluation",
     "HFRequest",
     "ParetoPoint",
+    "IdempotencyKey",
 ]
 
 #: Constraint names are deterministic so that migrations can address them on both databases.
@@ -344,6 +345,9 @@ class Evaluation(Base):
     artifacts: Mapped[Optional[dict[str, Any]]] = mapped_column(JSONValue())
     claimed_by: Mapped[Optional[str]] = mapped_column(String(200))
     heartbeat_at: Mapped[Optional[datetime]] = mapped_column(UTCDateTime())
+    #: When an HF task for the row was last sent to the queue (cleared when a task takes it):
+    #: the team's queued HF tasks are counted from it (DFSM_TEAM_MAX_QUEUED_HF).
+    queued_at: Mapped[Optional[datetime]] = mapped_column(UTCDateTime())
     started_at: Mapped[Optional[datetime]] = mapped_column(UTCDateTime())
     finished_at: Mapped[Optional[datetime]] = mapped_column(UTCDateTime())
     created_at: Mapped[datetime] = _created()
@@ -378,4 +382,25 @@ class ParetoPoint(Base):
     label: Mapped[str] = mapped_column(String(100), nullable=False)
     x: Mapped[Any] = mapped_column(JSONValue(), nullable=False)
     objectives: Mapped[Any] = mapped_column(JSONValue(), nullable=False)
+    created_at: Mapped[datetime] = _created()
+
+
+class IdempotencyKey(Base):
+    """An ``Idempotency-Key`` a team sent with a creating request, and what it created.
+
+    ``UNIQUE(team_id, scope, key)``: a retry with the same key finds the row and gets the
+    resource it names (``resource_id``) instead of a second one; ``request_hash`` (SHA-256 of
+    the request) tells a retry from a different request reusing the key (refused).
+    """
+
+    __tablename__ = "idempotency_keys"
+    __table_args__ = (UniqueConstraint("team_id", "scope", "key"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    team_id: Mapped[int] = _team_fk()
+    #: Which operation: ``studies``, ``models``, ``datasets``, ``hf_results``.
+    scope: Mapped[str] = mapped_column(String(32), nullable=False)
+    key: Mapped[str] = mapped_column(String(200), nullable=False)
+    request_hash: Mapped[str] = mapped_column(String(64), nullable=False)
+    resource_id: Mapped[int] = mapped_column(Integer, nullable=False)
     created_at: Mapped[datetime] = _created()

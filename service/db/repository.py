@@ -985,6 +985,17 @@ def put_evaluation_result(session: Session, evaluation_id: int, state: str, *,
     return False
 
 
+def release_evaluation(session: Session, evaluation_id: int, worker: str) -> bool:
+    """Give a running evaluation held by ``worker`` back (running -> pending, attempts kept):
+    its work was cancelled, not lost. False if ``worker`` did not hold it."""
+    return bool(_conditional_update(
+        session, Evaluation,
+        [Evaluation.id == evaluation_id, Evaluation.state == EvalState.RUNNING.value, Evaluation.claimed_by == worker],
+        {"state": EvalState.PENDING.value, "claimed_by": None, "heartbeat_at": None, "started_at": None,
+         "queued_at": None},
+    ))
+
+
 def retry_evaluation(session: Session, evaluation_id: int) -> bool:
     """Put a failed evaluation back to pending with attempts reset; False if it was not failed.
 

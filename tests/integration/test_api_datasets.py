@@ -261,7 +261,7 @@ def test_health_reports_database_schema_and_redis(client, db_url, tmp_path, back
     assert r.status_code == 200
     body = r.json()
     assert body["status"] == "ok" and body["version"]
-    assert body["database"] == {"ok": True, "dialect": backend, "revision": "0002", "head": "0002",
+    assert body["database"] == {"ok": True, "dialect": backend, "revision": "0003", "head": "0003",
                                 "at_head": True, "error": None}
     assert body["redis"] == {"configured": False, "ok": None, "error": None}
 

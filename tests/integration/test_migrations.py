@@ -29,8 +29,8 @@ def test_upgrade_from_empty_to_head_matches_the_models_and_downgrades_to_base(fr
         assert schema_status(engine).empty
         upgrade(url)
         status = check_schema(engine)
-        assert status.at_head and status.current == schema.head_revisions() == ("0002",)
-        assert _diff(engine) == [], "migrations 0001-0002 and the models disagree"
+        assert status.at_head and status.current == schema.head_revisions() == ("0003",)
+        assert _diff(engine) == [], "migrations 0001-0003 and the models disagree"
         assert set(inspect(engine).get_table_names()) == set(Base.metadata.tables) | {"alembic_version"}
 
         downgrade(url, "base")
@@ -41,7 +41,15 @@ def test_upgrade_from_empty_to_head_matches_the_models_and_downgrades_to_base(fr
         upgrade(url)  # and back up again
         assert _diff(engine) == []
 
-        downgrade(url, "0001")  # one step: 0002 only adds the HF requests' manifest and uploads
+        downgrade(url, "0002")  # one step: 0003 only adds the idempotency keys and evaluations.queued_at
+        engine.dispose()
+        assert schema_status(engine).current == ("0002",)
+        assert "idempotency_keys" not in inspect(engine).get_table_names()
+        assert "queued_at" not in {c["name"] for c in inspect(engine).get_columns("evaluations")}
+        upgrade(url)
+        assert _diff(engine) == []
+
+        downgrade(url, "0001")  # two steps: 0002 only adds the HF requests' manifest and uploads
         engine.dispose()
         assert schema_status(engine).current == ("0001",)
         assert {c["name"] for c in inspect(engine).get_columns("hf_requests")}.isdisjoint(
@@ -73,11 +81,11 @@ def test_app_refuses_an_out_of_date_or_unknown_schema(db_url, engine, tmp_path, 
     from service.config import Settings
 
     settings = Settings(database_url=db_url, artifact_dir=tmp_path / "a", api_key_pepper=TEST_PEPPER, env="test")
-    # a newer service version whose head is 0003: the database at 0002 is out of date
-    monkeypatch.setattr(schema, "head_revisions", lambda: ("0003",))
+    # a newer service version whose head is 0004: the database at 0003 is out of date
+    monkeypatch.setattr(schema, "head_revisions", lambda: ("0004",))
     with pytest.raises(SchemaError) as info:
         create_app(settings)
-    assert str(info.value).endswith("schema is out of date (revision 0002, this version needs 0003); "
+    assert str(info.value).endswith("schema is out of date (revision 0003, this version needs 0004); "
                                     "run `dfsm db upgrade`, then start again")
     monkeypatch.undo()
 
@@ -89,7 +97,7 @@ def test_app_refuses_an_out_of_date_or_unknown_schema(db_url, engine, tmp_path, 
             check_schema(engine)
     finally:
         with engine.begin() as conn:
-            conn.exec_driver_sql("UPDATE alembic_version SET version_num = '0002'")
+            conn.exec_driver_sql("UPDATE alembic_version SET version_num = '0003'")
 
 
 # ------------------------------------------------------------------ the CLI
@@ -121,11 +129,11 @@ def test_cli_db_upgrade_team_create_and_serve(cli, fresh_db_url, monkeypatch, tm
     r = cli("team", "create", "acme")
     assert r.exit_code == 2 and "`dfsm db upgrade`" in r.output
     r = cli("db", "current")
-    assert r.exit_code == 1 and "current: (empty)  head: 0002" in r.output
+    assert r.exit_code == 1 and "current: (empty)  head: 0003" in r.output
 
     r = cli("db", "upgrade")
     assert r.exit_code == 0, r.output
-    assert "is at revision 0002" in r.output
+    assert "is at revision 0003" in r.output
     assert cli("db", "current").exit_code == 0
     monkeypatch.delenv("DFSM_REDIS_URL", raising=False)
     monkeypatch.delenv("REDIS_URL", raising=False)

@@ -187,19 +187,19 @@ def test_bad_requests_name_the_problem_and_store_nothing(client, settings, make_
         ({"dataset_ids": [ds, ds + 1000]}, 404, lambda d: d == f"Dataset not found (dataset_ids[1]: {ds + 1000})"),
         ({"dataset_ids": [ds, ds]}, 422, lambda d: d == f"dataset_ids[1]: dataset {ds} is already listed at "
                                                         "dataset_ids[0]"),
-        ({"dataset_ids": []}, 422, lambda d: d[0]["loc"] == ["body", "dataset_ids"]
+        ({"dataset_ids": []}, 422, lambda d: d[0]["field"] == "dataset_ids"
          and "at least 1 item" in d[0]["msg"]),
-        ({"name": "no datasets"}, 422, lambda d: d[0]["loc"] == ["body", "dataset_ids"] and d[0]["type"] == "missing"),
+        ({"name": "no datasets"}, 422, lambda d: d[0]["field"] == "dataset_ids" and d[0]["type"] == "missing"),
         ({"dataset_ids": [ds], "fit": {}, "dataset_id": ds}, 422,
-         lambda d: d[0]["loc"] == ["body", "dataset_id"] and d[0]["type"] == "extra_forbidden"),
-        ({"dataset_ids": [ds], "fit": "margin=0.01"}, 422, lambda d: d[0]["loc"] == ["body", "fit"]),
-        ({"dataset_ids": [ds], "name": "x" * 201}, 422, lambda d: d[0]["loc"] == ["body", "name"]),
+         lambda d: d[0]["field"] == "dataset_id" and d[0]["type"] == "extra_forbidden"),
+        ({"dataset_ids": [ds], "fit": "margin=0.01"}, 422, lambda d: d[0]["field"] == "fit"),
+        ({"dataset_ids": [ds], "name": "x" * 201}, 422, lambda d: d[0]["field"] == "name"),
     ]
     with recording(client) as rec:
         for body, code, check in cases:
             r = client.post("/v1/models", headers=team.headers, json=body)
             assert r.status_code == code, (body, r.text)
-            assert check(r.json()["detail"]), (body, r.json())
+            assert check(r.json().get("errors") or problem(r)["detail"]), (body, r.json())
     assert rec.calls == [], "no job was sent"
     assert row_counts(client.app.state.db.engine, "dfsm_models") == {"dfsm_models": 0}
     assert model_files(settings) == []

@@ -364,5 +364,5 @@ def test_a_failing_hf_task_fails_its_row_and_the_study_with_a_reason(stack, api,
     assert body["status"] == "failed", body
     (row,) = study_rows(stack, sid)
     assert row.state == "failed"
-    assert row.reason == "HF task failed: RuntimeError: DFSM_TEST_FAIL_STAGES: injected failure in stage hifi"
+    assert row.reason == "HF task failed: DFSM_TEST_FAIL_STAGES: injected failure in stage hifi", "no class names"
     assert body["error"] == (f"dfsm: the high-fidelity training run at {row.design_point} failed: {row.reason}")
