@@ -100,6 +100,17 @@ def cancel_study(session: Session, team_id: int, study_id: int) -> Study:
     return repo.request_cancel(session, team_id, study_id)
 
 
+def held_studies(session: Any, team_id: int, limit: int = 1) -> list[int]:
+    """The team's oldest queued studies that never started (held back by the team's limit of
+    running studies, ``DFSM_TEAM_MAX_RUNNING``; their control step admits them when there is room)."""
+    from sqlalchemy import select
+
+    from .db.models import Study
+
+    return list(session.scalars(select(Study.id).where(Study.team_id == team_id, Study.status == "queued",
+                                                       Study.started_at.is_(None)).order_by(Study.id).limit(limit)))
+
+
 def resume_study(session: Session, team_id: int, study_id: int) -> Study:
     """Put a cancelled or failed study back to ``queued``; the caller commits, then :func:`kick`.
 

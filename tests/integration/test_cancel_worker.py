@@ -1,0 +1,118 @@
+"""Cancellation stops running work, on a real Celery worker with real Redis and PostgreSQL.
+
+A single-fidelity HF study whose first HF simulation takes about a minute on this machine
+(a 1800 s load case of the reference backend) is cancelled while that simulation runs: the
+task must stop within a few seconds (the cooperative check in the simulation loop, polled every
+0.5 s here), the row goes back to ``pending`` (not failed: a later study may want it), nothing
+of the study stays in the queues, the sweeper sends no second copy of a still-queued message,
+and the worker is free for the next study at once.
+
+The fixtures (fresh PostgreSQL database, Redis key prefix, worker subprocesses, the API on the
+same broker) are the ones of :mod:`tests.integration.test_worker`.
+"""
+from __future__ import annotations
+
+import copy
+import time
+
+import redis
+from sqlalchemy import select
+
+from service.db.models import Evaluation, Study
+from service.db.session import session_scope
+
+from .test_studies_api import TINY
+from .test_worker import REDIS_URL, api, new_team, poll, redis_prefix, stack, submit, workers  # noqa: F401
+
+LONG_HF = {**copy.deepcopy(TINY), "name": "long_hf", "fidelity": "high",
+           "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 1800, "transient": 30},
+           "optimizer": {"single": {"max_evals": 3}}}
+
+
+def _running_row(stack, team_id, timeout=120.0) -> Evaluation:
+    deadline = time.monotonic() + timeout
+    while True:
+        with session_scope(stack["sessions"]) as s:
+            row = s.scalars(select(Evaluation).where(Evaluation.team_id == team_id,
+                                                     Evaluation.state == "running")).first()
+            if row is not None:
+                return row
+        assert time.monotonic() < deadline, "no HF task started"
+        time.sleep(0.05)
+
+
+def test_a_cancelled_studys_running_hf_task_stops(stack, api, workers, redis_prefix):  # noqa: F811
+    w = workers(DFSM_CANCEL_POLL_S="0.5")
+    team_id, h = new_team(stack, "cancel")
+    sid = submit(api, h, LONG_HF)
+    row = _running_row(stack, team_id)
+    time.sleep(2.0)  # well inside the simulation (about a minute long)
+    r = api.post(f"/v1/studies/{sid}/cancel", headers=h)
+    assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
+    t_cancel = time.monotonic()
+    deadline = t_cancel + 10.0
+    while True:
+        with session_scope(stack["sessions"]) as s:
+            state = s.get(Evaluation, row.id).state
+        if state != "running":
+            break
+        assert time.monotonic() < deadline, "the HF task still runs 10 s after the cancel"
+        time.sleep(0.1)
+    stopped_after = time.monotonic() - t_cancel
+    assert stopped_after < 5.0, f"the HF task stopped only {stopped_after:.1f} s after the cancel"
+    with session_scope(stack["sessions"]) as s:
+        ev = s.get(Evaluation, row.id)
+        assert (ev.state, ev.claimed_by, ev.reason, ev.metrics) == ("pending", None, None, None), \
+            "a cancelled row is pending again, not failed"
+        st = s.get(Study, sid)
+        assert st.status == "cancelled" and st.error is None
+    deadline = time.monotonic() + 10.0
+    while "cancelled (no unfinished study wants it)" not in w.log.read_text():
+        assert time.monotonic() < deadline, w.log.read_text()[-3000:]
+        time.sleep(0.1)
+
+    # nothing of it stays queued, and the sweeper (every second here) sends no copies
+    r = redis.Redis.from_url(REDIS_URL)
+    time.sleep(3.0)
+    for q in ("control", "lofi", "hifi"):
+        assert r.llen(f"{redis_prefix}{q}") == 0, f"messages left in the {q} queue"
+
+    # the worker is free at once: a short study of another team runs to the end
+    other_id, h2 = new_team(stack, "after-cancel")
+    quick = {**copy.deepcopy(TINY), "fidelity": "high", "optimizer": {"single": {"max_evals": 1}}}
+    sid2 = submit(api, h2, quick)
+    body = poll(api, h2, sid2, timeout=120)
+    assert body["status"] == "done", body
+
+
+def test_the_sweeper_sends_no_second_copy_of_a_queued_message(stack, api, redis_prefix):  # noqa: F811
+    """With no worker consuming, the sweeper's kicks of a queued study leave one message, not one
+    per sweep (the issue saw 53 copies)."""
+    from workers.celery_app import make_celery
+    from workers.config import get_worker_settings
+    from workers.dispatch import CeleryDispatcher
+    from workers.runner import Context, sweep
+
+    import os
+    os.environ["DFSM_REDIS_KEY_PREFIX"] = redis_prefix
+    get_worker_settings.cache_clear()
+    try:
+        cfg = get_worker_settings().model_copy(update={"kick_after_s": 0.01, "sweep_interval_s": 1.0})
+        ctx = Context(sessions=stack["sessions"], dispatcher=CeleryDispatcher(make_celery(REDIS_URL)), config=cfg)
+        team_id, h = new_team(stack, "sweep-dup")
+        r = redis.Redis.from_url(REDIS_URL)
+        before = r.llen(f"{redis_prefix}control")
+        with session_scope(stack["sessions"]) as s:
+            from service.db import repository as repo
+
+            st = repo.create_study(s, team_id, "waiting", "controller", "high", copy.deepcopy(TINY))
+            sid = st.id
+        time.sleep(0.05)
+        kicked = [sid in sweep(ctx)["kicked"] for _ in range(5)]
+        assert all(kicked), "the study is idle and queued: every sweep wants to kick it"
+        assert r.llen(f"{redis_prefix}control") - before == 1, "one message, not one per sweep"
+        with session_scope(stack["sessions"]) as s:
+            s.get(Study, sid).status = "cancelled"
+    finally:
+        os.environ.pop("DFSM_REDIS_KEY_PREFIX", None)
+        get_worker_settings.cache_clear()
