@@ -126,7 +126,7 @@ def _study_spec(session: Session, study_id: int) -> dict:
 
 
 def ingest_results(session: Session, store: ArtifactStore, team_id: int, request_id: int,
-                   parsed: ParsedUpload) -> tuple[HFRequest, list[int]]:
+                   parsed: ParsedUpload, before_commit: Any = None) -> tuple[HFRequest, list[int]]:
     """Validate the uploaded outputs of a request and store them with the evaluation rows (all or nothing).
 
     Commits. Returns the answered request and the ids of the studies to advance now.
@@ -199,6 +199,8 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
             ts_rel = store_series(store, res.series)
             repo.put_evaluation_result(session, row.id, EvalState.DONE.value, metrics=outcome.metrics,
                                        artifacts={"output": up["artifact"], "timeseries": ts_rel})
+        if before_commit is not None:
+            before_commit(session, req.id)  # e.g. the Idempotency-Key, in the same transaction
         session.commit()
     except repo.Conflict:
         session.rollback()

@@ -31,7 +31,7 @@ from typing import Any, Optional, Sequence
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -134,6 +134,27 @@ def _validation_errors(exc: RequestValidationError) -> list[dict]:
     return out
 
 
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method the OpenAPI document names at the request's path (Starlette's own ``Allow``
+    names only the first route that matched the path)."""
+    app = request.app
+    table = getattr(app.state, "_allow_table", None)
+    if table is None:
+        table = []
+        for path, item in app.openapi().get("paths", {}).items():
+            rx = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(path)) + "$")
+            methods = sorted(m.upper() for m in item if m in ("get", "post", "put", "patch", "delete"))
+            table.append((rx, methods))
+        app.state._allow_table = table
+    found: set[str] = set()
+    for rx, methods in table:
+        if rx.match(request.url.path):
+            found.update(methods)
+    if "GET" in found:
+        found.add("HEAD")
+    return sorted(found)
+
+
 def install_problem_handlers(app: FastAPI) -> None:
     """Problem-details handlers for HTTP errors, request validation and the service's errors."""
     from sqlalchemy.exc import DataError, OperationalError
@@ -142,6 +163,12 @@ def install_problem_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
+        if exc.status_code == 405:
+            allow = _allowed_methods(request)
+            if request.method == "OPTIONS" and allow:
+                return Response(status_code=204, headers={"Allow": ", ".join(allow + ["OPTIONS"])})
+            return problem_response(405, f"method {request.method} is not allowed here; allowed: {', '.join(allow)}",
+                                    headers={"Allow": ", ".join(allow)})
         detail = exc.detail if exc.detail is not None else _title(exc.status_code)
         field = getattr(exc, "field", None) or (field_of(detail) if exc.status_code == 422 else None)
         return problem_response(exc.status_code, detail, field=field, headers=getattr(exc, "headers", None))
@@ -180,10 +207,6 @@ def install_problem_handlers(app: FastAPI) -> None:
         return problem_response(503, "Database unavailable")
 
 
-class _BodyTooLarge(Exception):
-    pass
-
-
 class BodyLimit:
     """ASGI middleware: refuse a request body beyond ``limit`` bytes with a problem 413, before
     the app parses it (a ``Content-Length`` beyond the limit is refused without reading a byte;
@@ -216,28 +239,31 @@ class BodyLimit:
             if n > self.limit:
                 return await self._refuse()(scope, receive, send)
         seen = 0
-        started = False
+        refused = False
 
         async def counted():
-            nonlocal seen
+            nonlocal seen, refused
+            if refused:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.limit:
-                    raise _BodyTooLarge()
+                    # answer now; the app sees the client gone, and whatever it sends is dropped
+                    refused = True
+                    await self._refuse()(scope, receive, send)
+                    return {"type": "http.disconnect"}
             return message
 
-        async def tracked(message):
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
+        async def guarded(message):
+            if not refused:
+                await send(message)
 
         try:
-            await self.app(scope, counted, tracked)
-        except _BodyTooLarge:
-            if not started:
-                await self._refuse()(scope, receive, send)
+            await self.app(scope, counted, guarded)
+        except Exception:  # noqa: BLE001 - the app's reaction to the disconnect we made
+            if not refused:
+                raise
 
 
 class CatchAll:
@@ -261,8 +287,6 @@ class CatchAll:
 
         try:
             await self.app(scope, receive, tracked)
-        except _BodyTooLarge:
-            raise
         except Exception:  # noqa: BLE001 - logged, answered as a 500
             logger.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
             if started:

@@ -1130,9 +1130,15 @@ def answer_hf_request(session: Session, request_id: int, uploads: Sequence[Mappi
         {"status": HFRequestStatus.UPLOADED.value, "uploads": [dict(u) for u in uploads], "uploaded_at": utcnow()},
     )
     if not ids:
-        row = get_hf_request(session, request_id)
-        raise Conflict(f"HF request {request_id} is already answered (status {row.status}): its results are stored; "
-                       "nothing was changed")
+        get_hf_request(session, request_id)  # NotFound
+        # the status as committed now (the session may hold the row as it read it, still pending)
+        status = session.scalar(select(HFRequest.status).where(HFRequest.id == request_id)
+                                .execution_options(populate_existing=True))
+        if status == HFRequestStatus.PENDING.value:  # pragma: no cover - the winner rolled back meanwhile
+            raise Conflict(f"HF request {request_id} was being answered by another upload at the same time; "
+                           "nothing was changed: send it again")
+        raise Conflict(f"HF request {request_id} is already answered (status {status}), by another upload that "
+                       "arrived first: its results are stored; nothing was changed")
     return _reload(session, HFRequest, request_id)  # type: ignore[return-value]
 
 

@@ -21,10 +21,11 @@ import os
 from pathlib import Path
 from typing import Optional
 
-from fastapi import APIRouter, HTTPException, Request, status
+from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
+from .. import idempotency as idem
 from ..artifacts import ArtifactStore
 from ..db import repository as repo
 from ..db.models import DatasetKind
@@ -94,7 +95,21 @@ def _validate(staged: StagedFile, signals: Optional[list[str]]) -> repo.NewDatas
     )
 
 
-def _ingest(session: Session, store: ArtifactStore, team_id: int, parsed: ParsedUpload) -> DatasetPublic:
+def upload_digest(parsed: ParsedUpload) -> str:
+    """SHA-256 of an upload's content (text fields, file names and file contents), for
+    ``Idempotency-Key``."""
+    return idem.request_hash({"fields": {k: list(v) for k, v in sorted(parsed.fields.items())},
+                              "files": [[f.field_name, f.filename, f.sha256] for f in parsed.files]})
+
+
+def _ingest(session: Session, store: ArtifactStore, team_id: int, parsed: ParsedUpload,
+            key: Optional[str] = None, response: Optional[Response] = None) -> DatasetPublic:
+    digest = upload_digest(parsed) if key else None
+    if key:
+        first = idem.lookup(session, team_id, "datasets", key, digest)
+        if first is not None:
+            response.headers[idem.REPLAYED_HEADER] = "true"
+            return DatasetPublic.model_validate(repo.get_dataset(session, team_id, first))
     name, signals = _form(parsed)
     kinds = {_KIND_OF_EXT.get(os.path.splitext(f.filename)[1].lower()) for f in parsed.files}
     records = [_validate(f, signals) for f in parsed.files]  # raises 422 before anything is stored
@@ -107,6 +122,11 @@ def _ingest(session: Session, store: ArtifactStore, team_id: int, parsed: Parsed
             if store.put(staged.path, rec.artifact_path):
                 created.append(rec.artifact_path)
         ds = repo.create_dataset(session, team_id, name, kinds.pop().value, records)
+        if key and not idem.remember(session, team_id, "datasets", key, digest, ds.id):
+            # a concurrent retry won: its dataset holds the same content-addressed files (kept)
+            response.headers[idem.REPLAYED_HEADER] = "true"
+            first = idem.lookup(session, team_id, "datasets", key, digest)
+            return DatasetPublic.model_validate(repo.get_dataset(session, team_id, first))
         session.commit()
     except BaseException:
         session.rollback()
@@ -124,14 +144,17 @@ def _ingest(session: Session, store: ArtifactStore, team_id: int, parsed: Parsed
     responses={413: {"model": ErrorPublic}, 415: {"model": ErrorPublic}, 422: {"model": ErrorPublic}},
 )
 async def upload_dataset(request: Request, team: CurrentTeam, session: SessionDep, store: ArtifactsDep,
-                         settings: SettingsDep) -> DatasetPublic:
-    """Upload one or more runs as a new dataset (see the module docstring for the form)."""
+                         settings: SettingsDep, response: Response,
+                         idempotency_key: idem.IdempotencyKeyHeader = None) -> DatasetPublic:
+    """Upload one or more runs as a new dataset (see the module docstring for the form). With an
+    ``Idempotency-Key``, a retry of the same upload returns the first dataset."""
+    key = idem.check_key(idempotency_key)
     with store.staging() as folder:
         try:
             parsed = await parse_upload(request, folder, settings.max_upload_bytes)
         except UploadError as exc:
             raise _fail(exc.detail, exc.status_code) from None
-        return await run_in_threadpool(_ingest, session, store, team.id, parsed)
+        return await run_in_threadpool(_ingest, session, store, team.id, parsed, key, response)
 
 
 @router.get("", response_model=DatasetsPublic)

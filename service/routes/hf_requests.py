@@ -24,12 +24,13 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Optional
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from sqlalchemy.orm import Session
 
 from .. import hf_requests as svc
+from .. import idempotency as idem
 from ..artifacts import ArtifactStore
 from ..db import repository as repo
 from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep, SettingsDep
@@ -96,14 +97,38 @@ def download_bundle(request_id: IdPath, team: CurrentTeam, session: SessionDep, 
                         filename=f"hf_request_{req.id}.zip")
 
 
-def _precheck(session: Session, team_id: int, request_id: int) -> None:
-    svc.check_pending(session, team_id, request_id)
+def _precheck(session: Session, team_id: int, request_id: int, key: Optional[str]) -> bool:
+    """404 / 409 before the (long) upload; True when ``key`` was used before (a retry: the
+    answer is decided once the body is read)."""
+    repo.get_hf_request(session, request_id, team_id=team_id)
+    used = bool(key) and idem.exists(session, team_id, "hf_results", key)
+    if not used:
+        svc.check_pending(session, team_id, request_id)
     session.rollback()  # end the read transaction before the (long) upload
+    return used
 
 
-def _ingest(session: Session, store: ArtifactStore, team_id: int, request_id: int, parsed: ParsedUpload):
+def _digest(request_id: int, parsed: ParsedUpload) -> str:
+    return idem.request_hash({"request_id": int(request_id),
+                              "fields": {k: list(v) for k, v in sorted(parsed.fields.items())},
+                              "files": [[f.field_name, f.filename, f.sha256] for f in parsed.files]})
+
+
+def _ingest(session: Session, store: ArtifactStore, team_id: int, request_id: int, parsed: ParsedUpload,
+            key: Optional[str] = None, response: Optional[Response] = None):
+    digest = _digest(request_id, parsed) if key else None
+    if key:
+        first = idem.lookup(session, team_id, "hf_results", key, digest)
+        if first is not None:
+            response.headers[idem.REPLAYED_HEADER] = "true"
+            return svc.to_public(session, repo.get_hf_request(session, first, team_id=team_id), store), []
+
+    def remember(s: Session, rid: int) -> None:
+        if key and not idem.remember(s, team_id, "hf_results", key, digest, rid):
+            raise repo.Conflict(f"{idem.HEADER}: a concurrent request with this key answered HF request {rid}")
+
     try:
-        req, targets = svc.ingest_results(session, store, team_id, request_id, parsed)
+        req, targets = svc.ingest_results(session, store, team_id, request_id, parsed, before_commit=remember)
     except UploadError as exc:
         raise HTTPException(status_code=exc.status_code, detail=exc.detail) from None
     return svc.to_public(session, req, store), targets
@@ -113,16 +138,19 @@ def _ingest(session: Session, store: ArtifactStore, team_id: int, request_id: in
              responses={**_NOT_FOUND, 409: {"model": ErrorPublic, "description": "Already answered."},
                         413: {"model": ErrorPublic}, 415: {"model": ErrorPublic}, 422: {"model": ErrorPublic}})
 async def upload_results(request_id: IdPath, request: Request, team: CurrentTeam, session: SessionDep,
-                         store: ArtifactsDep, settings: SettingsDep, dispatcher: DispatcherDep) -> HFRequestPublic:
-    """Answer an HF request with its OpenFAST outputs (one per case); the study then resumes."""
-    await run_in_threadpool(_precheck, session, team.id, request_id)  # 404 / 409 before reading the body
+                         store: ArtifactsDep, settings: SettingsDep, dispatcher: DispatcherDep, response: Response,
+                         idempotency_key: idem.IdempotencyKeyHeader = None) -> HFRequestPublic:
+    """Answer an HF request with its OpenFAST outputs (one per case); the study then resumes.
+    With an ``Idempotency-Key``, a retry of the same upload returns the request (not a 409)."""
+    key = idem.check_key(idempotency_key)
+    await run_in_threadpool(_precheck, session, team.id, request_id, key)  # 404 / 409 before reading the body
     with store.staging() as folder:
         try:
             parsed = await parse_upload(request, folder, settings.max_upload_bytes)
         except UploadError as exc:
             raise HTTPException(status_code=exc.status_code, detail=exc.detail) from None
-        public, targets = await run_in_threadpool(_ingest, session, store, team.id, request_id, parsed)
+        public, targets = await run_in_threadpool(_ingest, session, store, team.id, request_id, parsed, key,
+                                                  response)
     for sid in targets:  # after the commit
         dispatcher.advance(sid)
     return public
-

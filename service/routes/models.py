@@ -22,6 +22,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, HTTPException, Response, status
 from fastapi.responses import FileResponse
 
+from .. import idempotency as idem
 from .. import models_service as svc
 from ..db import repository as repo
 from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep
@@ -47,9 +48,21 @@ _NOT_FOUND = {404: {"model": ErrorPublic, "description": "Missing, or another te
                         422: {"model": ErrorPublic, "description": "Invalid request; the detail starts with the "
                                                                    "path of the field."}})
 def create_model(body: ModelCreate, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep,
-                 response: Response) -> ModelDetailPublic:
-    """Fit a DFSM on the team's datasets; it is queued at once and fitted in the background (poll it)."""
-    row = svc.submit_model(session, team.id, body.dataset_ids, name=body.name, fit=body.fit)
+                 response: Response, idempotency_key: idem.IdempotencyKeyHeader = None) -> ModelDetailPublic:
+    """Fit a DFSM on the team's datasets; it is queued at once and fitted in the background (poll it).
+    With an ``Idempotency-Key``, a retry returns the first model (``Idempotent-Replayed: true``)."""
+    key = idem.check_key(idempotency_key)
+    digest = idem.request_hash(body.model_dump(mode="json")) if key else None
+    first = idem.lookup(session, team.id, "models", key, digest) if key else None
+    row = None
+    if first is None:
+        row = svc.submit_model(session, team.id, body.dataset_ids, name=body.name, fit=body.fit)
+        if key and not idem.remember(session, team.id, "models", key, digest, row.id):
+            first = idem.lookup(session, team.id, "models", key, digest)
+    if first is not None:
+        response.headers["Location"] = f"/v1/models/{first}"
+        response.headers[idem.REPLAYED_HEADER] = "true"
+        return ModelDetailPublic.of(repo.get_model(session, first, team_id=team.id))
     session.commit()
     svc.send_fit(dispatcher, row.id)  # only after the commit
     response.headers["Location"] = f"/v1/models/{row.id}"

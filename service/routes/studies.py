@@ -21,6 +21,7 @@ from fastapi.security import HTTPAuthorizationCredentials
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from .. import idempotency as idem
 from .. import studies_service as svc
 from ..db import repository as repo
 from ..db.models import Evaluation, Team
@@ -126,13 +127,30 @@ DispatcherDep = Annotated[Any, Depends(get_dispatcher)]
              responses={422: {"model": ErrorPublic, "description": "Invalid specification; the detail starts with "
                                                                    "the path of the field."}})
 def submit_study(body: StudyCreate, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep,
-                 artifacts: ArtifactsDep, response: Response) -> StudyPublic:
+                 artifacts: ArtifactsDep, response: Response,
+                 idempotency_key: idem.IdempotencyKeyHeader = None) -> StudyPublic:
     """Submit a study; it is queued at once and runs in the background (poll it).
-    ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``)."""
+    ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``).
+    With an ``Idempotency-Key``, a retry returns the first study (``Idempotent-Replayed: true``)."""
+    key = idem.check_key(idempotency_key)
+    digest = idem.request_hash(body.model_dump(mode="json")) if key else None
+    if key:
+        first = idem.lookup(session, team.id, "studies", key, digest)
+        if first is not None:
+            return _replayed(response, repo.get_study(session, first, team_id=team.id, with_state=False))
     study = svc.submit_study(session, team.id, body.spec, name=body.name, artifacts=artifacts)
+    if key and not idem.remember(session, team.id, "studies", key, digest, study.id):
+        first = idem.lookup(session, team.id, "studies", key, digest)  # a concurrent retry won
+        return _replayed(response, repo.get_study(session, first, team_id=team.id, with_state=False))
     session.commit()
     svc.kick(dispatcher, study.id)  # only after the commit
     response.headers["Location"] = f"/v1/studies/{study.id}"
+    return StudyPublic.model_validate(study)
+
+
+def _replayed(response: Response, study) -> StudyPublic:
+    response.headers["Location"] = f"/v1/studies/{study.id}"
+    response.headers[idem.REPLAYED_HEADER] = "true"
     return StudyPublic.model_validate(study)
 
 
