@@ -28,10 +28,15 @@ the study and every client made two warm-up requests:
    pause): the throughput ceiling; its latency is clients / throughput (Little's law).
 
 The load average (the machine is shared) and the CPU seconds each role used during phase 1
-are reported. Last line: one JSON object with ``poll_p50_ms``, ``poll_p99_ms``,
-``submit_p50_ms``, ``submit_p99_ms``, ``clients`` and the other figures.
+are reported. Phase 1 is repeated ``--rounds`` times (default 5): ``poll_p99_ms`` and ``submit_p99_ms``
+are the median over the rounds of each round's p99, ``*_p99_worst_ms`` the worst round. The
+API runs with ``DFSM_SERVER_TIMING=1``: each answer says how long the request spent in the app
+(``Server-Timing``), so the output splits each p99 into the time in the app (handlers,
+database, thread pool) and the rest (event loop, sockets, the OS scheduler). Last line: one
+JSON object with ``poll_p50_ms``, ``poll_p99_ms``, ``submit_p50_ms``, ``submit_p99_ms``,
+``clients`` and the other figures.
 
-    python -m benchmarks.api [--clients 50] [--poll-interval 0.25] [--polls 40] [--api-workers 2]
+    python -m benchmarks.api [--clients 50] [--poll-interval 0.25] [--polls 40] [--rounds 5] [--api-workers 2]
 """
 from __future__ import annotations
 
@@ -79,6 +84,7 @@ class Connection:
         self._head = f"Host: {host}:{port}\r\n" + "".join(f"{k}: {v}\r\n" for k, v in headers.items())
         self._reader: Optional[asyncio.StreamReader] = None
         self._writer: Optional[asyncio.StreamWriter] = None
+        self.app_ms = float("nan")  # the server's time in the app for the last answer (Server-Timing)
 
     async def open(self) -> "Connection":
         self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
@@ -115,11 +121,14 @@ class Connection:
             raw = await self._reader.readuntil(b"\r\n\r\n")
         lines = raw.split(b"\r\n")
         status, length = int(lines[0].split()[1]), 0
+        self.app_ms = float("nan")
         for line in lines[1:]:
             name, _, value = line.partition(b":")
             name = name.strip().lower()
             if name == b"content-length":
                 length = int(value)
+            elif name == b"server-timing" and b"dur=" in value:
+                self.app_ms = float(value.split(b"dur=")[1].split(b";")[0])
             elif name == b"transfer-encoding":
                 raise RuntimeError(f"{method} {path}: chunked answers are not read by this client")
         payload = await self._reader.readexactly(length) if length else b""
@@ -147,7 +156,7 @@ async def _wait_active(conn: Connection, sid: int, timeout: float) -> dict:
 async def _paced_client(conn: Connection, sid: int, polls: int, interval: float, t0: float,
                         submit_slot: int, name: str) -> tuple[list[float], list[float]]:
     """Poll every ``interval`` s from ``t0``; the request of slot ``submit_slot`` is a submit."""
-    poll, submit = [], []
+    poll, submit, poll_app, submit_app = [], [], [], []
     last_index = -1
     n_poll = 0
     for k in range(polls + 1):
@@ -158,6 +167,7 @@ async def _paced_client(conn: Connection, sid: int, polls: int, interval: float,
         if k == submit_slot:
             await _checked(conn, "POST", "/v1/studies", {"spec": SMALL_STUDY, "name": name})
             submit.append((time.perf_counter() - scheduled) * 1e3)
+            submit_app.append(conn.app_ms)
             continue
         if n_poll % 2 == 0:
             await _checked(conn, "GET", f"/v1/studies/{sid}")
@@ -167,7 +177,8 @@ async def _paced_client(conn: Connection, sid: int, polls: int, interval: float,
                 last_index = page["data"][-1]["index"]
         n_poll += 1
         poll.append((time.perf_counter() - scheduled) * 1e3)
-    return poll, submit
+        poll_app.append(conn.app_ms)
+    return poll, submit, poll_app, submit_app
 
 
 async def _timed(conn: Connection, method: str, path: str, body: Any = None) -> float:
@@ -191,19 +202,27 @@ async def _bench(host: str, port: int, key: str, spec: dict, args, cpu_probe) ->
             await asyncio.gather(*[_checked(c, "GET", f"/v1/studies/{sid}") for c in conns])
             await asyncio.gather(*[_checked(c, "GET", f"/v1/studies/{sid}/iterations?after=0") for c in conns])
 
-        # 1. paced polls with one submit per client
+        # 1. paced polls with one submit per client, repeated --rounds times
         status_start = (await _checked(main, "GET", f"/v1/studies/{sid}"))["status"]
         load_start, cpu_start = os.getloadavg(), cpu_probe()
         rng = random.Random(5)
-        t0 = time.perf_counter() + 0.05
+        rounds = []
+        paced_wall = 0.0
         lo, hi = args.polls // 4, max(args.polls // 4 + 1, (3 * args.polls) // 4)
-        results = await asyncio.gather(*[
-            _paced_client(c, sid, args.polls, args.poll_interval, t0 + rng.uniform(0.0, args.poll_interval),
-                          rng.randrange(lo, hi), f"api-bench-{i}") for i, c in enumerate(conns)])
-        paced_wall = time.perf_counter() - t0
+        for r in range(args.rounds):
+            t0 = time.perf_counter() + 0.05
+            results = await asyncio.gather(*[
+                _paced_client(c, sid, args.polls, args.poll_interval, t0 + rng.uniform(0.0, args.poll_interval),
+                              rng.randrange(lo, hi), f"api-bench-{r}-{i}") for i, c in enumerate(conns)])
+            wall = time.perf_counter() - t0
+            paced_wall += wall
+            rounds.append({"poll": [x for p in results for x in p[0]], "submit": [x for p in results for x in p[1]],
+                           "poll_app": [x for p in results for x in p[2]],
+                           "submit_app": [x for p in results for x in p[3]], "wall_s": wall,
+                           "load_1m": os.getloadavg()[0]})
         cpu_end, load_end = cpu_probe(), os.getloadavg()
-        poll = [x for p, _ in results for x in p]
-        submit = [x for _, s in results for x in s]
+        poll = [x for rd in rounds for x in rd["poll"]]
+        submit = [x for rd in rounds for x in rd["submit"]]
         status_mid = (await _checked(main, "GET", f"/v1/studies/{sid}"))["status"]
 
         # 2. a burst of simultaneous submits (over fresh connections, each used once before)
@@ -231,7 +250,7 @@ async def _bench(host: str, port: int, key: str, spec: dict, args, cpu_probe) ->
                 await _checked(main, "POST", f"/v1/studies/{s['id']}/cancel")
     finally:
         await asyncio.gather(*[c.close() for c in conns + burst_conns])
-    return {"poll": poll, "submit": submit, "burst": list(burst), "closed": closed_lat,
+    return {"poll": poll, "submit": submit, "rounds": rounds, "burst": list(burst), "closed": closed_lat,
             "paced_wall_s": paced_wall, "closed_wall_s": closed_wall, "study_id": sid,
             "status": [status_start, status_mid, st["status"]], "progress_end": st.get("progress") or {},
             "load_start": load_start, "load_end": load_end,
@@ -382,6 +401,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--clients", type=int, default=50, help="Concurrent clients (one connection each).")
     ap.add_argument("--poll-interval", type=float, default=0.25, help="Seconds between a client's polls.")
     ap.add_argument("--polls", type=int, default=40, help="Polls per client (one more slot is its submit).")
+    ap.add_argument("--rounds", type=int, default=5, help="Repetitions of the paced phase (median and worst p99).")
+    ap.add_argument("--no-gc-freeze", action="store_true", help="Run the API without freezing its heap "
+                                                                 "(DFSM_GC_FREEZE=0), for comparison.")
     ap.add_argument("--burst", type=int, default=50, help="Simultaneous submits of the burst phase.")
     ap.add_argument("--closed-polls", type=int, default=10, help="Back-to-back polls per client (closed loop).")
     ap.add_argument("--api-workers", type=int, default=2, help="uvicorn worker processes.")
@@ -410,6 +432,8 @@ def main(argv=None) -> dict:
             "DFSM_REDIS_KEY_PREFIX": prefix,
             "DFSM_ARTIFACT_DIR": str(Path(tmp) / "artifacts"),
             "DFSM_API_KEY_PEPPER": secrets.token_urlsafe(32),
+            "DFSM_SERVER_TIMING": "1",
+            "DFSM_GC_FREEZE": "0" if args.no_gc_freeze else "1",
         })
         up = _dfsm(["db", "upgrade"], tmp, env, timeout=300)
         if up.returncode:
@@ -468,14 +492,39 @@ def main(argv=None) -> dict:
           f"{len(poll) / res['paced_wall_s']:.0f} requests/s): p50 {_pct(poll, 50)} ms, p99 {_pct(poll, 99)} ms, "
           f"max {max(poll):.1f} ms")
     print(f"{len(sub)} submits among them: p50 {_pct(sub, 50)} ms, p99 {_pct(sub, 99)} ms, max {max(sub):.1f} ms")
+    per_round = []
+    for i, rd in enumerate(res["rounds"]):
+        pa = [x for x in rd["poll_app"] if x == x]
+        sa = [x for x in rd["submit_app"] if x == x]
+        row = {"poll_p99_ms": _pct(rd["poll"], 99), "submit_p99_ms": _pct(rd["submit"], 99),
+               "poll_p50_ms": _pct(rd["poll"], 50), "submit_p50_ms": _pct(rd["submit"], 50),
+               "poll_app_p99_ms": _pct(pa, 99) if pa else None, "submit_app_p99_ms": _pct(sa, 99) if sa else None,
+               "load_1m": round(rd["load_1m"], 2)}
+        per_round.append(row)
+        print(f"round {i + 1}: poll p50 {row['poll_p50_ms']} / p99 {row['poll_p99_ms']} ms (in the app: p99 "
+              f"{row['poll_app_p99_ms']} ms), submit p50 {row['submit_p50_ms']} / p99 {row['submit_p99_ms']} ms "
+              f"(in the app: p99 {row['submit_app_p99_ms']} ms), load {row['load_1m']}")
+    med = lambda k: round(float(np.median([r[k] for r in per_round])), 2)  # noqa: E731
+    worst = lambda k: round(float(max(r[k] for r in per_round)), 2)  # noqa: E731
+    print(f"over {len(per_round)} rounds: poll p99 median {med('poll_p99_ms')} / worst {worst('poll_p99_ms')} ms, "
+          f"submit p99 median {med('submit_p99_ms')} / worst {worst('submit_p99_ms')} ms")
     print(f"burst of {len(burst)} simultaneous submits: p50 {_pct(burst, 50)} ms, p99 {_pct(burst, 99)} ms")
     print(f"closed loop, {args.clients} clients back to back: {len(closed) / res['closed_wall_s']:.0f} requests/s, "
           f"p50 {_pct(closed, 50)} ms, p99 {_pct(closed, 99)} ms")
     result = {
         "poll_p50_ms": _pct(poll, 50),
-        "poll_p99_ms": _pct(poll, 99),
+        "poll_p99_ms": med("poll_p99_ms"),
+        "poll_p99_worst_ms": worst("poll_p99_ms"),
         "submit_p50_ms": _pct(sub, 50),
-        "submit_p99_ms": _pct(sub, 99),
+        "submit_p99_ms": med("submit_p99_ms"),
+        "submit_p99_worst_ms": worst("submit_p99_ms"),
+        "rounds": len(per_round),
+        "poll_app_p99_ms_median": med("poll_app_p99_ms") if all(r["poll_app_p99_ms"] is not None
+                                                                for r in per_round) else None,
+        "submit_app_p99_ms_median": med("submit_app_p99_ms") if all(r["submit_app_p99_ms"] is not None
+                                                                    for r in per_round) else None,
+        "per_round": per_round,
+        "gc_freeze": not args.no_gc_freeze,
         "clients": args.clients,
         "poll_interval_s": args.poll_interval,
         "polls": len(poll),

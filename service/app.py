@@ -73,6 +73,50 @@ def _preload_request_imports(settings: Settings) -> None:
         import kombu.transport.redis  # noqa: F401
 
 
+def _freeze_heap() -> None:
+    """Move every object alive now (the preloaded NumPy, SciPy, Numba, SQLAlchemy, pydantic:
+    about 200 000 objects) out of the garbage collector's reach (:func:`gc.freeze`).
+
+    A full (generation 2) collection traverses every tracked object; with the preloaded
+    libraries one took about 180 ms of CPU (measured on this 2-core machine under load),
+    holding the GIL, during which the process answers nothing. Python runs one when the
+    objects that survived since the last one exceed a quarter of the old ones: right after the
+    imports that is soon, so the first one used to fall on an early request. Collected and
+    frozen here, at start-up, a later full collection only walks what was allocated since. (In
+    1530 requests of a poll/submit mix no further full collection ran, frozen or not.)
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
+class _ServerTiming:
+    """ASGI middleware (``DFSM_SERVER_TIMING=1``): add ``Server-Timing: app;dur=<ms>``, the time
+    from the request's arrival in the app to the start of its answer, in-flight wait included.
+    A client then tells the time spent in the app (handlers, database, waiting for a thread)
+    from the time spent outside it (the event loop, the socket, the OS scheduler)."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        import time
+
+        t0 = time.perf_counter()
+
+        async def timed(message):
+            if message["type"] == "http.response.start":
+                dur = (time.perf_counter() - t0) * 1e3
+                message = {**message, "headers": list(message.get("headers", [])) +
+                           [(b"server-timing", f"app;dur={dur:.3f}".encode())]}
+            await send(message)
+
+        await self.app(scope, receive, timed)
+
+
 class _InFlightLimit:
     """ASGI middleware: at most ``limit`` HTTP requests in the app at once; the others wait in
     the event loop, holding neither a thread nor a database connection.
@@ -121,6 +165,8 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     """
     settings = settings or get_settings()
     _preload_request_imports(settings)
+    if settings.gc_freeze and settings.env != "test":
+        _freeze_heap()
     engine = make_engine(settings.database_url, **settings.engine_options())
     try:
         check_schema(engine)
@@ -159,6 +205,8 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     app.add_middleware(CatchAll)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(_InFlightLimit, limit=_pool_capacity(engine))
+    if settings.server_timing:
+        app.add_middleware(_ServerTiming)
     return app
 
 

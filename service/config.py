@@ -23,6 +23,12 @@ DFSM_MAX_BODY_BYTES       ``1000000`` (1 MB)                   any other request
 DFSM_API_KEY_PEPPER       ``changethis`` (placeholder)         secret mixed into key hashes;
                                                                outside development at least 32
                                                                characters, not a placeholder
+DFSM_GC_FREEZE            ``true``                             freeze the heap of an API process
+                                                               after its imports (full garbage
+                                                               collections of 180 ms were the
+                                                               latency tail; not in ``test``)
+DFSM_SERVER_TIMING        ``false``                            add ``Server-Timing: app;dur=ms``
+                                                               to every answer (benchmarks.api)
 DFSM_DB_POOL_SIZE         ``10``                               PostgreSQL connections an API
                                                                process keeps open
 DFSM_DB_MAX_OVERFLOW      ``30``                               extra connections it may open
@@ -113,6 +119,10 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(200_000_000, gt=0, description="Total file bytes accepted per upload request.")
     max_body_bytes: int = Field(1_000_000, gt=0, description="Largest request body other than an upload (JSON); "
                                                              "a larger one is 413 before it is parsed.")
+    gc_freeze: bool = Field(True, description="Freeze the heap after the imports of an API process (gc.freeze): "
+                                              "full garbage collections then skip the libraries' objects.")
+    server_timing: bool = Field(False, description="Add a Server-Timing header (time in the app) to every "
+                                                   "answer (benchmarks.api).")
     db_pool_size: int = Field(10, ge=1, description="PostgreSQL connections an API process keeps in its pool.")
     db_max_overflow: int = Field(30, ge=0, description="Connections beyond the pool opened under a burst, closed "
                                                        "when returned.")
