@@ -993,7 +993,7 @@ class ControllerEvaluator:
             except Exception as exc:  # noqa: BLE001 - the batch never raises for a simulator failure
                 log.warning("%s-fidelity simulation of %d point(s) failed", fidelity, len(live), exc_info=True)
                 for i, _ in live:
-                    results[i] = self._failed(f"{fidelity}-fidelity simulation error: {type(exc).__name__}: {exc}")
+                    results[i] = self._failed(f"{fidelity}-fidelity simulation error: {exc}")
                 continue
             nc = len(self.load_cases)
             for j, (i, _) in enumerate(live):
@@ -1315,7 +1315,7 @@ class ControllerEvaluator:
                 res = self._hf_backend().run_case(self.hf_design(point), load_case, workdir)
             except Exception as exc:  # noqa: BLE001 - OpenFAST failed, timed out, wrote nothing readable
                 log.warning("openfast run of case %s failed", self._case_label(load_case), exc_info=True)
-                return CaseEvaluation(None, f"{type(exc).__name__}: {exc}")
+                return CaseEvaluation(None, f"OpenFAST run failed: {exc}")
             files = {k: v for k, v in res.artifacts.items() if k in ("output", "log")}
             res.series.meta.update({"backend": "openfast", "backend_version": self.backend_version})
             return self.score_run(res.series, load_case, point, files=files)
