@@ -323,3 +323,31 @@ def test_a_team_runs_at_most_its_limit_of_studies_at_once(sessions, make_team, t
         assert s.get(Study, ids[2]).status == "queued" and s.get(Study, ids[2]).started_at is None
         repo.request_cancel(s, a.id, ids[0])
     assert advance(ctx, ids[2]).startswith("awaiting"), "a place is free once one is cancelled"
+
+
+# ------------------------------------------------------------------ staging folders of killed HF tasks
+def test_the_sweeper_removes_the_work_folders_of_killed_hf_tasks(sessions, tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from service.artifacts import ArtifactStore
+    from workers.config import WorkerSettings
+    from workers.dispatch import RecordingDispatcher
+    from workers.runner import Context, sweep_staging
+
+    store = ArtifactStore(tmp_path / "art").ensure()
+    root = store.root / store.STAGING
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()  # a pid that has exited
+    host = socket.gethostname()
+    killed = root / f"hifi-{host}-{dead}-17-abc123"
+    alive = root / f"hifi-{host}-{os.getpid()}-18-def456"
+    upload = root / "up-xyz"
+    for d in (killed, alive, upload):
+        d.mkdir(parents=True)
+    (killed / "case.fst").write_text("left by a killed task")
+    ctx = Context(sessions=sessions, dispatcher=RecordingDispatcher(), config=WorkerSettings(), artifacts=store)
+    assert sweep_staging(ctx) == [killed.name]
+    assert not killed.exists() and alive.is_dir() and upload.is_dir(), "live work and uploads are left alone"
