@@ -306,7 +306,6 @@ _DESCRIPTIONS = {
            "uploads).",
     "415": "Not the expected media type.",
     "422": "Invalid input: `detail` starts with the field, `field` names it, `errors` lists every field error.",
-    "429": "The team's concurrency limit is reached (problem details).",
     "500": "Internal server error (logged; no traceback is sent).",
     "503": "Database unavailable.",
 }
