@@ -25,7 +25,8 @@ from .. import idempotency as idem
 from .. import studies_service as svc
 from ..db import repository as repo
 from ..db.models import Evaluation, Team
-from ..deps import _bearer, ArtifactsDep, current_team, CurrentTeam, IdPath, INT32_MAX, Pagination, SessionDep
+from ..deps import (INT32_MAX, ArtifactsDep, CurrentTeam, IdPath, Pagination, SessionDep, SettingsDep, _bearer,
+                    current_team)
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import (
     IterationPublic,
@@ -127,18 +128,21 @@ DispatcherDep = Annotated[Any, Depends(get_dispatcher)]
              responses={422: {"model": ErrorPublic, "description": "Invalid specification; the detail starts with "
                                                                    "the path of the field."}})
 def submit_study(body: StudyCreate, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep,
-                 artifacts: ArtifactsDep, response: Response,
+                 artifacts: ArtifactsDep, settings: SettingsDep, response: Response,
                  idempotency_key: idem.IdempotencyKeyHeader = None) -> StudyPublic:
     """Submit a study; it is queued at once and runs in the background (poll it).
-    ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``).
-    With an ``Idempotency-Key``, a retry returns the first study (``Idempotent-Replayed: true``)."""
+    ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``). Other
+    file fields must be under the server's allowed folders (``DFSM_SPEC_FILE_ROOTS``, none by
+    default); the work a spec asks for is bounded (``DFSM_SPEC_MAX_*``: 422 naming the field and
+    the limit). With an ``Idempotency-Key``, a retry returns the first study
+    (``Idempotent-Replayed: true``)."""
     key = idem.check_key(idempotency_key)
     digest = idem.request_hash(body.model_dump(mode="json")) if key else None
     if key:
         first = idem.lookup(session, team.id, "studies", key, digest)
         if first is not None:
             return _replayed(response, repo.get_study(session, first, team_id=team.id, with_state=False))
-    study = svc.submit_study(session, team.id, body.spec, name=body.name, artifacts=artifacts)
+    study = svc.submit_study(session, team.id, body.spec, name=body.name, artifacts=artifacts, settings=settings)
     if key and not idem.remember(session, team.id, "studies", key, digest, study.id):
         first = idem.lookup(session, team.id, "studies", key, digest)  # a concurrent retry won
         return _replayed(response, repo.get_study(session, first, team_id=team.id, with_state=False))
