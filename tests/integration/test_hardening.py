@@ -351,3 +351,12 @@ def test_the_sweeper_removes_the_work_folders_of_killed_hf_tasks(sessions, tmp_p
     ctx = Context(sessions=sessions, dispatcher=RecordingDispatcher(), config=WorkerSettings(), artifacts=store)
     assert sweep_staging(ctx) == [killed.name]
     assert not killed.exists() and alive.is_dir() and upload.is_dir(), "live work and uploads are left alone"
+
+
+def test_options_answers_the_allowed_methods(client):
+    r = client.options("/v1/studies")
+    assert r.status_code == 204 and set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "POST", "OPTIONS"}
+    r = client.options("/v1/studies/12")
+    assert r.status_code == 204 and set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "OPTIONS"}
+    r = client.put("/v1/studies/12")
+    assert r.status_code == 405 and r.headers["allow"] == "GET, HEAD" and problem(r)
