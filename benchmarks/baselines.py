@@ -38,6 +38,10 @@ JUDGED = ("fit_s", "sim_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen
           "twr_bs_my_rms_mnm", "del_rel_err", "failed")
 
 
+def _rounded(d: dict) -> dict:
+    return {k: (round(v, 4) if isinstance(v, float) else _rounded(v) if isinstance(v, dict) else v) for k, v in d.items()}
+
+
 def _factory(discon: Path):
     return lambda dt, n: RoscoController(discon, dt, n=n)
 
@@ -111,9 +115,11 @@ def main(argv=None) -> dict:
             row["fit_failed"] = e["fit_failed"]
         row["engine"] = ",".join(e.get("engines", []))
         if "open_loop" in e:
-            row["open_loop_gen_speed_rms_rpm"] = e["open_loop"].get("gen_speed_rms_rpm")
-            row["open_loop_failed"] = e["open_loop"].get("failed")
-        out[kind] = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
+            ol = e["open_loop"]
+            row["open_loop"] = {k: ol.get(k) for k in ("sim_ms_per_case", "gen_speed_rms_rpm", "gen_power_rms_mw",
+                                                       "twr_bs_my_rms_mnm", "ptfm_pitch_rms_deg", "del_rel_err",
+                                                       "failed")}
+        out[kind] = _rounded(row)
     dfsm = out.get("dfsm", {})
     wins = []
     for kind in ("n4sid", "lstm"):
@@ -121,6 +127,10 @@ def main(argv=None) -> dict:
             a, b = out.get(kind, {}).get(k), dfsm.get(k)
             if a is not None and b is not None and a < b:
                 wins.append(f"{kind} {k}")
+        for k, a in out.get(kind, {}).get("open_loop", {}).items():
+            b = dfsm.get("open_loop", {}).get(k)
+            if a is not None and b is not None and a < b:
+                wins.append(f"{kind} open_loop {k}")
     out["baseline_wins"] = wins
     out["validation_runs"] = len(valid)
     out["plot"] = result["plot"]

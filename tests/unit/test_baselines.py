@@ -34,14 +34,14 @@ def system():
 
 @pytest.fixture(scope="module")
 def runs(system):
-    train = [simulate_known(system, WIND, 500.0, 0.02, seed=s) for s in (1, 2)]
-    valid = simulate_known(system, WIND, 500.0, 0.02, seed=7)
+    train = [simulate_known(system, WIND, 400.0, 0.05, seed=s) for s in (1, 2)]
+    valid = simulate_known(system, WIND, 400.0, 0.05, seed=7)
     return train, valid
 
 
 @pytest.fixture(scope="module")
 def n4sid_model(runs):
-    return fit_n4sid(runs[0], SPEC, N4SIDOptions(max_order=14))
+    return fit_n4sid(runs[0], SPEC, N4SIDOptions(max_order=13))
 
 
 def _nrmse(pred, ref, skip):
@@ -53,7 +53,7 @@ def test_n4sid_recovers_the_known_linear_system(runs, n4sid_model, system):
     _, valid = runs
     m = n4sid_model
     seq = prepare_sequences(valid, m.spec, transient=0.0)
-    err = _nrmse(m.predict(seq.U), seq.Y, 500)
+    err = _nrmse(m.predict(seq.U), seq.Y, 500)  # after 50 s
     # an unseen run, predicted from the inputs alone: every output within 3 % of its std
     assert np.all(err < 0.03), dict(zip(m.spec.outputs, err.round(4)))
     # the identified model carries the system's oscillatory modes (platform pitch, tower)
@@ -73,10 +73,10 @@ def test_n4sid_save_load_round_trip_and_plant_matches_the_truth(runs, n4sid_mode
     for k in N4SIDModel._ARRAYS:
         np.testing.assert_array_equal(getattr(back, k), getattr(m, k))
     assert back.spec == m.spec
-    # as a plant at the engine's finer step (0.02 s, not the model's 0.1 s), open loop with
+    # as a plant at the engine's finer step (0.05 s, not the model's 0.1 s), open loop with
     # the recorded commands: the response of the true system (the exact DFSM) is reproduced
     _, valid = runs
-    dt = 0.02
+    dt = 0.05
     env = {"wind": valid["wind"][None], "wave": valid["wave"][None]}
     ctrl = lambda: ReplayController(valid["gen_torque"][None], valid["pitch"][None], dt)  # noqa: E731
     truth = simulate(DFSMPlant(system.as_dfsm()), ctrl(), env, dt,
@@ -84,14 +84,14 @@ def test_n4sid_save_load_round_trip_and_plant_matches_the_truth(runs, n4sid_mode
     res = simulate(back.plant(), ctrl(), env, dt,
                    init={"gen_torque": valid["gen_torque"][:1], "pitch": valid["pitch"][:1]})
     assert not res.failed.any()
-    k = 5000  # after 100 s
+    k = 2000  # after 100 s
     for name in ("gen_speed", "ptfm_pitch", "twr_bs_my"):
         a, b = res.outputs[name][0, k:], truth.outputs[name][0, k:]
         assert np.std(a - b) < 0.05 * np.std(b), name
 
 
 def test_a_diverging_baseline_run_is_reported_failed(runs, n4sid_model):
-    _, valid = runs
+    valid = runs[1].resample(0.1)
     m = n4sid_model
     bad = N4SIDModel(**{**m.__dict__, "A": m.A * 1.05, "Ac": np.full_like(m.Ac, np.nan)})  # spectral radius > 1
     rep = replay(bad, [valid], None, t_start=100.0)
@@ -107,7 +107,7 @@ def test_a_diverging_baseline_run_is_reported_failed(runs, n4sid_model):
 
 
 def test_compare_models_reports_every_metric_and_plots(runs, n4sid_model, tmp_path):
-    train, valid = runs
+    train, valid = runs[0], runs[1].resample(0.1)
     out = compare_models(train, [valid], None, models=("n4sid",), fitted={"n4sid": n4sid_model})
     e = out["n4sid"]
     for key in ("fit_s", "sim_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw",
@@ -152,13 +152,14 @@ def test_lstm_learns_the_known_linear_system_and_trains_deterministically(lstm_r
     # save/load: the same predictions, without PyTorch at run time
     back = load_model(m.save(tmp_path / "m.lstm.npz"))
     np.testing.assert_array_equal(back.predict(seq.U, seq.Y[0]), m.predict(seq.U, seq.Y[0]))
-    # and as a plant in the engine (0.05 s steps, the model's 0.5 s inside)
-    dt = 0.05
+    # and as a plant in the engine (0.1 s steps, the model's 0.5 s inside)
+    valid = valid.resample(0.1)
+    dt = 0.1
     res = simulate(back.plant(), ReplayController(valid["gen_torque"][None], valid["pitch"][None], dt),
                    {"wind": valid["wind"][None], "wave": valid["wave"][None]}, dt,
                    init={"y_init": seq.Y[:1]})
     assert not res.failed.any()
-    gs = res.outputs["gen_speed"][0, ::10][:seq.Y.shape[0]]
+    gs = res.outputs["gen_speed"][0, ::5][:seq.Y.shape[0]]
     ref = seq.Y[:gs.size, list(m.spec.outputs).index("gen_speed")]
     assert np.std(gs[100:] - ref[100:]) < 0.5 * np.std(ref[100:])
 
