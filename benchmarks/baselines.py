@@ -48,7 +48,7 @@ def _factory(discon: Path):
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--epochs", type=int, default=100, help="LSTM training epochs")
+    ap.add_argument("--epochs", type=int, default=100, help="LSTM training epochs (default: LSTMOptions' 100)")
     ap.add_argument("--no-doe", action="store_true", help="validate on the three openfast/ seed-3 runs only")
     ap.add_argument("--plot", type=Path, default=Path("out/baselines.png"), help="error-vs-time figure")
     ap.add_argument("--summary", type=Path, default=None, help="write the full result (per run) as JSON")

@@ -58,7 +58,8 @@ class LSTMOptions:
     hidden : int
         LSTM cells (the paper: 10).
     epochs : int
-        Passes over the training windows.
+        Passes over the training windows (the paper: 10, with Keras; here windows of 60 s,
+        few per run, so more passes: 100 take about 20 s of one CPU on the 15 OpenFAST runs).
     window : float
         Length of a training window [s] (the hidden state starts at zero in each, as in
         simulation); windows overlap by half.
@@ -75,7 +76,7 @@ class LSTMOptions:
     """
 
     hidden: int = 10
-    epochs: int = 30
+    epochs: int = 100
     window: float = 60.0
     batch: int = 16
     lr: float = 1e-2
