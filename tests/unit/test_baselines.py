@@ -195,3 +195,19 @@ def test_cli_compare_on_real_openfast_runs(openfast_dir, tmp_path):
             assert e["gen_speed_rms_rpm"] is not None and e["sim_ms_per_case"] > 0
         assert load_model(out["model_files"][kind]).kind == kind
     assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+def test_without_pytorch_the_lstm_fit_says_why(runs, monkeypatch):
+    """No torch on the machine: fitting says how to install it; the comparison reports it."""
+    import sys
+
+    from dfsm_core.baselines import lstm
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` raises ImportError
+    assert lstm.torch_available() is False
+    assert "pip install" in lstm.TORCH_MISSING
+    valid = runs[1].resample(0.5)
+    out = compare_models(runs[0], [valid], None, models=("lstm",), open_loop=False)
+    assert "PyTorch is not installed" in out["lstm"]["fit_failed"] and out["lstm"]["failed"] == 1
+    monkeypatch.undo()  # the real module back (re-importing torch in one process breaks it)
+    lstm.torch_available()
