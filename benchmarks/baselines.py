@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -31,10 +32,10 @@ from dfsm_core.baselines.lstm import TORCH_MISSING, torch_available
 from dfsm_core.control.rosco import RoscoController
 from dfsm_core.io import read_run
 
-KEYS = ("fit_s", "sim_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw", "twr_bs_my_rms_mnm",
+KEYS = ("fit_s", "fit_cpu_s", "sim_ms_per_case", "sim_cpu_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw", "twr_bs_my_rms_mnm",
         "del_rel_err", "failed", "cases")
 #: Lower is better for these (what "a baseline wins" is judged on).
-JUDGED = ("fit_s", "sim_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw",
+JUDGED = ("fit_s", "fit_cpu_s", "sim_ms_per_case", "sim_cpu_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw",
           "twr_bs_my_rms_mnm", "del_rel_err", "failed")
 
 
@@ -116,7 +117,7 @@ def main(argv=None) -> dict:
         row["engine"] = ",".join(e.get("engines", []))
         if "open_loop" in e:
             ol = e["open_loop"]
-            row["open_loop"] = {k: ol.get(k) for k in ("sim_ms_per_case", "gen_speed_rms_rpm", "gen_power_rms_mw",
+            row["open_loop"] = {k: ol.get(k) for k in ("sim_ms_per_case", "sim_cpu_ms_per_case", "gen_speed_rms_rpm", "gen_power_rms_mw",
                                                        "twr_bs_my_rms_mnm", "ptfm_pitch_rms_deg", "del_rel_err",
                                                        "failed")}
         out[kind] = _rounded(row)
@@ -134,6 +135,7 @@ def main(argv=None) -> dict:
     out["baseline_wins"] = wins
     out["validation_runs"] = len(valid)
     out["plot"] = result["plot"]
+    out["load_average"] = [round(v, 2) for v in os.getloadavg()]
     print(json.dumps(out))
     return out
 

@@ -9,7 +9,8 @@ with each model as the plant, by the run's recorded wind and waves:
 - **open loop**: with the recorded generator torque and pitch (a replay controller).
 
 Per model: construction (fit) time, simulation time per case scaled to a 700 s case (the
-paper's case length), MSE/RMS per signal, DEL error, failed runs (with reasons).
+paper's case length), both wall-clock and CPU time of this process (less sensitive to a
+loaded machine), MSE/RMS per signal, DEL error, failed runs (with reasons).
 Simulation uses the engine's loops: the DFSM with ROSCO runs in the compiled loop, the
 baselines in the generic loop (one Python call of plant and controller per step).
 """
@@ -153,7 +154,9 @@ def replay(model, runs: Sequence[TimeSeries], make_controller: Callable | Sequen
                 entries[i] = {"source": runs[i].source, "failed": True, "reason": f"setup: {exc}", "sim_ms": None}
             continue
         try:
+            cpu0 = _time.process_time()
             res = simulate(plant, ctrl, env, step, init=init)
+            cpu_ms = (_time.process_time() - cpu0) * 1e3 / len(idx)
         except (DFSMError, ValueError, FloatingPointError) as exc:  # e.g. non-finite measurements
             for i in idx:
                 entries[i] = {"source": runs[i].source, "failed": True, "reason": f"simulation: {exc}", "sim_ms": None}
@@ -165,9 +168,10 @@ def replay(model, runs: Sequence[TimeSeries], make_controller: Callable | Sequen
         per_case_ms = res.wall_s * 1e3 / len(idx)
         for j, i in enumerate(idx):
             ref = refs[i]
+            scale = CASE_SECONDS / max(ref.duration, 1e-9)
             entry = {"source": runs[i].source, "failed": bool(res.failed[j]), "reason": res.reasons[j],
-                     "sim_ms": per_case_ms, "sim_ms_per_case": per_case_ms * CASE_SECONDS / max(ref.duration, 1e-9),
-                     "engine": res.engine}
+                     "sim_ms": per_case_ms, "sim_ms_per_case": per_case_ms * scale,
+                     "sim_cpu_ms_per_case": cpu_ms * scale, "engine": res.engine}
             if not res.failed[j]:
                 sim_ts = TimeSeries(ref.time, {k: v[j] for k, v in res.outputs.items()}, f"{model_kind(model)}:{ref.source}")
                 entry.update(compare_runs(sim_ts, ref, t_start=t_start))
@@ -184,10 +188,12 @@ def replay(model, runs: Sequence[TimeSeries], make_controller: Callable | Sequen
 def _summary(rep: ValidationReport) -> dict:
     s = rep.summary()
     ms = [r["sim_ms_per_case"] for r in rep.runs if r.get("sim_ms_per_case") is not None]
+    cpu = [r["sim_cpu_ms_per_case"] for r in rep.runs if r.get("sim_cpu_ms_per_case") is not None]
     out = {
         "cases": s["runs"], "failed": s["failed_cases"],
         "failed_runs": [{"source": r["source"], "reason": r["reason"]} for r in rep.runs if r["failed"]],
         "sim_ms_per_case": float(np.mean(ms)) if ms else None,
+        "sim_cpu_ms_per_case": float(np.mean(cpu)) if cpu else None,
         "engines": sorted({r["engine"] for r in rep.runs if r.get("engine")}),
     }
     for name, (_, unit) in COMPARED.items():
@@ -244,18 +250,19 @@ def compare_models(train: Sequence[TimeSeries], valid: Sequence[TimeSeries],
     for kind in models:
         if progress:
             progress(kind, "fit")
+        fit_cpu_s = None
         if kind in fitted:
             model = fitted[kind]
             fit_s = float(getattr(model, "report", {}).get("construction_s", float("nan")))
         else:
-            t0 = _time.perf_counter()
+            t0, c0 = _time.perf_counter(), _time.process_time()
             try:
                 model = fit_model(kind, train, options.get(kind))
             except (DFSMError, ValueError, np.linalg.LinAlgError) as exc:
                 result[kind] = {"fit_failed": str(exc), "failed": len(valid), "cases": len(valid),
                                 "fit_s": _time.perf_counter() - t0}
                 continue
-            fit_s = _time.perf_counter() - t0
+            fit_s, fit_cpu_s = _time.perf_counter() - t0, _time.process_time() - c0
         result["_models"][kind] = model
         if progress:
             progress(kind, "closed loop")
@@ -266,7 +273,7 @@ def compare_models(train: Sequence[TimeSeries], valid: Sequence[TimeSeries],
             except (DFSMError, ValueError):
                 pass
         closed = replay(model, valid, make_controller, t_start=t_start)
-        entry = {"fit_s": fit_s, **_summary(closed), "runs": closed.runs}
+        entry = {"fit_s": fit_s, "fit_cpu_s": fit_cpu_s, **_summary(closed), "runs": closed.runs}
         if open_loop:
             if progress:
                 progress(kind, "open loop")

@@ -110,7 +110,7 @@ def test_compare_models_reports_every_metric_and_plots(runs, n4sid_model, tmp_pa
     train, valid = runs[0], runs[1].resample(0.1)
     out = compare_models(train, [valid], None, models=("n4sid",), fitted={"n4sid": n4sid_model})
     e = out["n4sid"]
-    for key in ("fit_s", "sim_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw",
+    for key in ("fit_s", "fit_cpu_s", "sim_ms_per_case", "sim_cpu_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw",
                 "twr_bs_my_rms_mnm", "gen_speed_mse", "del_rel_err", "failed", "open_loop", "runs"):
         assert key in e, key
     assert e["failed"] == 0 and e["del_rel_err"] < 0.05 and e["sim_ms_per_case"] > 0
