@@ -80,11 +80,12 @@ import time as _time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
 from .._validation import DataError, DFSMError
+from ..cancel import Cancelled, checkpoint, current_check
 from ..loadcases import LoadCase
 
 __all__ = [
@@ -1117,12 +1118,39 @@ def _read_settings(fst: Path) -> dict:
     return out
 
 
+def _kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL the process group started for ``proc`` (OpenFAST and whatever it started), then reap it."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    with contextlib.suppress(Exception):
+        proc.wait(timeout=10)
+
+
+def _wait(proc: subprocess.Popen, time_limit_s: float, stop: Callable[[], bool] | None) -> int:
+    """``proc``'s return code; :class:`subprocess.TimeoutExpired` beyond ``time_limit_s``,
+    :class:`~dfsm_core.cancel.Cancelled` when ``stop`` says so (asked every 0.5 s)."""
+    if stop is None:
+        return proc.wait(timeout=time_limit_s)
+    deadline = _time.monotonic() + time_limit_s
+    while True:
+        left = deadline - _time.monotonic()
+        if left <= 0:
+            raise subprocess.TimeoutExpired(proc.args, time_limit_s)
+        try:
+            return proc.wait(timeout=min(0.5, left))
+        except subprocess.TimeoutExpired:
+            checkpoint(stop, "the OpenFAST run")
+
+
 def run_process(argv: list[str], cwd: str | os.PathLike, log_path: str | os.PathLike, time_limit_s: float, *,
-                env: Mapping[str, str] | None = None) -> tuple[int | None, float, bool]:
+                env: Mapping[str, str] | None = None,
+                should_stop: Callable[[], bool] | None = None) -> tuple[int | None, float, bool]:
     """Start ``argv`` in ``cwd`` (console output to ``log_path``) and wait at most ``time_limit_s``.
 
     The one place where OpenFAST and TurbSim processes are started and waited for. The
-    process runs in its own session; on the time limit its whole process group is killed.
+    process runs in its own session; its whole process group is killed on the time limit,
+    when ``should_stop`` (else the current cancellation check) says stop
+    (:class:`~dfsm_core.cancel.Cancelled` is raised), or when the caller is interrupted (a task's time limit, Ctrl-C).
 
     Returns
     -------
@@ -1142,17 +1170,14 @@ def run_process(argv: list[str], cwd: str | os.PathLike, log_path: str | os.Path
         proc = subprocess.Popen(list(argv), cwd=cwd, stdout=log_fh, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, env=dict(env) if env is not None else None,
                                 start_new_session=True)
+        stop = current_check(should_stop)
         try:
-            rc = proc.wait(timeout=time_limit_s)
+            rc = _wait(proc, time_limit_s, stop)
         except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)  # the group of the process started above
-            proc.wait()
+            _kill_group(proc)
             return None, _time.perf_counter() - t0, True
-        except BaseException:  # interrupted (KeyboardInterrupt, worker shutdown): never leave it running
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        except BaseException:  # cancelled, or the caller interrupted: never leave it running
+            _kill_group(proc)
             raise
     return rc, _time.perf_counter() - t0, False
 
@@ -1160,7 +1185,7 @@ def run_process(argv: list[str], cwd: str | os.PathLike, log_path: str | os.Path
 def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | None = None,
                  time_limit_s: float = 7200.0, *, signals: Iterable[str] | None = None,
                  cleanup: bool = True, version: str | None = None, env: Mapping[str, str] | None = None,
-                 log_lines: int = 40):
+                 log_lines: int = 40, should_stop: Callable[[], bool] | None = None):
     """Run OpenFAST on one input file and read its output.
 
     OpenFAST runs in the folder of ``fst_path`` (its console output goes to
@@ -1189,6 +1214,11 @@ def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | No
         Environment of the process (default: this process's).
     log_lines : int
         Lines of the log quoted in error messages.
+    should_stop : callable, optional
+        Cancel check (:mod:`dfsm_core.cancel`; combined with an enclosing
+        :func:`~dfsm_core.cancel.cancel_scope`'s), asked about every 0.5 s while OpenFAST runs:
+        ``True`` kills the process group and raises :class:`~dfsm_core.cancel.Cancelled`
+        (the case files are kept).
 
     Returns
     -------
@@ -1222,9 +1252,13 @@ def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | No
             p.unlink()
     log_path = fst.with_suffix(".log")
     try:
-        rc, wall, timed_out = run_process([str(exe), fst.name], fst.parent, log_path, time_limit_s, env=env)
+        rc, wall, timed_out = run_process([str(exe), fst.name], fst.parent, log_path, time_limit_s, env=env,
+                                          should_stop=should_stop)
     except OSError as exc:
         raise OpenFASTError(f"{fst}: cannot start OpenFAST {exe} ({exc.strerror})", fst=str(fst)) from None
+    except Cancelled:
+        _update_marker(case_dir, status="failed", error="cancelled")
+        raise
     if timed_out:
         tail = _tail(log_path, log_lines)
         _update_marker(case_dir, status="failed", error=f"time limit {time_limit_s:g} s")

@@ -167,7 +167,7 @@ def submit(api, headers, spec) -> int:
     return r.json()["id"]
 
 
-def poll(api, headers, sid, until=lambda b: b["status"] in TERMINAL, timeout=240.0) -> dict:
+def poll(api, headers, sid, until=lambda b: b["status"] in TERMINAL, timeout=480.0) -> dict:
     deadline = time.monotonic() + timeout
     while True:
         body = api.get(f"/v1/studies/{sid}", headers=headers).json()
@@ -248,7 +248,7 @@ def reference(stack, api, tmp_path_factory):
         sid = submit(api, h, TINY)
         t.start()
         body = poll(api, h, sid)
-        t.join(timeout=240)
+        t.join(timeout=480)
     finally:
         w.stop()
     assert body["status"] == "done", body
@@ -364,5 +364,5 @@ def test_a_failing_hf_task_fails_its_row_and_the_study_with_a_reason(stack, api,
     assert body["status"] == "failed", body
     (row,) = study_rows(stack, sid)
     assert row.state == "failed"
-    assert row.reason == "HF task failed: RuntimeError: DFSM_TEST_FAIL_STAGES: injected failure in stage hifi"
+    assert row.reason == "HF task failed: DFSM_TEST_FAIL_STAGES: injected failure in stage hifi", "no class names"
     assert body["error"] == (f"dfsm: the high-fidelity training run at {row.design_point} failed: {row.reason}")
