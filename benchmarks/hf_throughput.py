@@ -68,6 +68,7 @@ def main(argv=None) -> dict:
     from service.db.models import Evaluation
     from service.db.schema import upgrade
     from service.db.session import make_engine, make_session_factory, session_scope
+    from dfsm_core.study_spec import FileAccess
     from service.studies_service import kick, submit_study
     from workers.celery_app import make_celery
     from workers.dispatch import CeleryDispatcher
@@ -109,7 +110,7 @@ def main(argv=None) -> dict:
                     "optimizer": {"trust_region": {"max_iter": 1}, "max_hf": 1}}
             with session_scope(sessions) as s:
                 team = repo.create_team(s, f"bench-{n}-{uuid.uuid4().hex[:6]}")
-                sid = submit_study(s, team.id, spec).id
+                sid = submit_study(s, team.id, spec, files=FileAccess()).id  # the operator's own paths
             load0 = os.getloadavg()
             t0 = time.time()
             kick(dispatcher, sid)

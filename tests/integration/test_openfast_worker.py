@@ -41,6 +41,12 @@ VARS = [{"name": "omega_pc", "lower": 0.1, "upper": 0.3, "x0": 0.18},
         {"name": "zeta_pc", "lower": 0.6, "upper": 3.0, "x0": 2.2}]
 
 
+def _allow(api, *folders) -> None:
+    """The operator allows spec files (the deck, the executable) under ``folders`` (DFSM_SPEC_FILE_ROOTS)."""
+    st = api.app.state.settings
+    api.app.state.settings = st.model_copy(update={"spec_file_roots": os.pathsep.join(str(f) for f in folders)})
+
+
 def _spec(deck, exe, **hf):
     return {
         "name": "openfast_mf", "kind": "controller", "fidelity": "multi", "variables": VARS,
@@ -57,6 +63,7 @@ def _spec(deck, exe, **hf):
 def test_openfast_study_fits_its_dfsm_and_runs_mf_through_celery(stack, api, openfast_deck, openfast_exe,
                                                                   turbsim_exe):
     team_id, h = new_team(stack, "openfast")
+    _allow(api, openfast_deck.parents[2], openfast_exe.parent)
     w = Worker(stack, DFSM_TURBSIM=turbsim_exe, DFSM_OPENFAST=openfast_exe)
     try:
         sid = submit(api, h, _spec(openfast_deck, openfast_exe))
@@ -119,6 +126,7 @@ def test_openfast_failures_become_failed_evaluations_with_openfast_s_message(sta
                                                                              openfast_exe, tmp_path):
     team_id, h = new_team(stack, "openfast-fail")
     bad = _bad_deck(openfast_deck, tmp_path)
+    _allow(api, openfast_deck.parents[2], openfast_exe.parent, tmp_path)
     w = Worker(stack, DFSM_OPENFAST=openfast_exe)
     try:
         sid_bad = submit(api, h, _high(bad, openfast_exe, time_limit_s=300))
