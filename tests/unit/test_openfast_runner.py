@@ -1,6 +1,9 @@
 """OpenFAST case decks (written from the real IEA-15 VolturnUS-S deck) and the OpenFAST runner.
 
-OpenFAST is not installed here: ``tests/fixtures/fake_openfast.py`` stands in for it. It is
+The real OpenFAST (``../shared/bin``) runs in ``tests/unit/test_turbsim.py``,
+``tests/integration/test_openfast_worker.py`` and ``tests/e2e/test_hf_agent.py``; here
+``tests/fixtures/fake_openfast.py`` stands in for it, for what it serves better (fast checks of
+the case deck as OpenFAST reads it, and fault paths: crashes, garbage output, hangs). It is
 copied as ``openfast`` into a folder put first on PATH; it reads the case deck the way
 OpenFAST needs it (TMax, DT, the uniform wind file, the SeaState WaveMod 5 elevation file, the
 ROSCO library and DISCON named by ServoDyn) and writes an OpenFAST text output from the
