@@ -10,8 +10,9 @@ DEL subject to overspeed <= 1.25.
 
 1. The DFSM is fitted on the OpenFAST run at x_init (the run is also the HF evaluation of
    x_init), driven on the LF side by the same field's hub and rotor-averaged winds.
-2. LF only (COBYQA on DFSM + FastRosco), MF (the staged trust region of
-   ``benchmarks.multifidelity``) and HF only (COBYQA on OpenFAST) from x_init; HF only runs
+2. LF only (COBYQA on DFSM + FastRosco), MF (the trust region with the options of
+   ``benchmarks.multifidelity``, HF budget ``--mf-max-hf``) and HF only (COBYQA on OpenFAST)
+   from x_init; HF only runs
    in a second process at the same time (the two share the cache, so x_init runs once).
 3. Every optimum is evaluated in HF.
 
@@ -179,12 +180,14 @@ def main(argv=None) -> dict:
         print(json.dumps(out))
         return out
 
-    from benchmarks.multifidelity import MF_STAGES, SOLVER_ROUNDS
+    import dataclasses
+
+    from benchmarks.multifidelity import MF_OPTIONS, SOLVER_ROUNDS
     from dfsm_core import turbsim
     from dfsm_core.optimize import InMemoryCache, SingleFidelityOptions
-    from dfsm_core.optimize.drivers import run_low
+    from dfsm_core.optimize.drivers import run_low, run_multifidelity
     from dfsm_core.optimize.evaluators import solve_subproblem_batched
-    from dfsm_core.studies import fit_dfsm_at, run_multifidelity_stages
+    from dfsm_core.studies import fit_dfsm_at
 
     t_start = time.perf_counter()
     problem, ev, store, lc = _setup(args)
@@ -239,8 +242,8 @@ def main(argv=None) -> dict:
         mf = _Counting(mf_ev)
         mf.hf_points.add(json.dumps({k: round(float(v), 12) for k, v in sorted(X_INIT.items())}))
         t0 = time.perf_counter()
-        res_mf = run_multifidelity_stages(problem, mf, x0, MF_STAGES, max_hf=args.mf_max_hf,
-                                          solver=lambda s, f: solve_subproblem_batched(s, f, rounds=SOLVER_ROUNDS))
+        res_mf = run_multifidelity(problem, mf, x0, options=dataclasses.replace(MF_OPTIONS, max_hf=args.mf_max_hf),
+                                   solver=lambda s, f: solve_subproblem_batched(s, f, rounds=SOLVER_ROUNDS))
         mf_s = time.perf_counter() - t0
         print(f"MF: {res_mf.n_lf} LF + {res_mf.n_hf} HF calls in {mf_s:.0f} s; {res_mf.message}")
 

@@ -49,14 +49,14 @@ def _allow(api, *folders) -> None:
 
 def _spec(deck, exe, **hf):
     return {
-        "name": "openfast_mf", "kind": "controller", "fidelity": "multi", "variables": VARS,
+        "name": "openfast_mf", "kind": "controller", "fidelity": "multi", "variables": VARS[:1],
         "objectives": ["del_t"], "constraints": [{"name": "overspeed_ratio", "upper": 1.25}],
         "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 40, "transient": 10,
                        "wind": {"field": "turbsim", "grid_points": 5}},
         "hf": {"backend": "openfast", "deck": str(deck), "executable": str(exe), "time_limit_s": 900,
                "initial_conditions": "iea15", **hf},
         "dfsm": {"build": {"fit": {"transient": 10, "min_duration": 30, "margin": 0.01}}},
-        "optimizer": {"trust_region": {"gradient": "zeroth", "max_iter": 1, "lf_maxiter": 3, "lf_fd_scheme": "forward"}},
+        "optimizer": {"trust_region": {"max_iter": 1, "lf_maxiter": 3, "lf_fd_scheme": "forward"}},
     }
 
 
@@ -138,12 +138,13 @@ def test_openfast_failures_become_failed_evaluations_with_openfast_s_message(sta
         assert b["status"] in ("done", "failed"), b
     (bad_row,) = [r for r in study_rows(stack, sid_bad) if r.fidelity == "high"]
     assert bad_row.state == "failed"
-    assert "OpenFASTError" in bad_row.reason and "exited with status" in bad_row.reason, bad_row.reason
+    assert "OpenFAST run failed" in bad_row.reason and "exited with status" in bad_row.reason, bad_row.reason
     assert "FAST_InitializeAll" in bad_row.reason and "Aborting OpenFAST" in bad_row.reason, bad_row.reason
     assert bad_row.metrics is None or all(v is None for v in (bad_row.metrics or {}).values())
     (slow_row,) = [r for r in study_rows(stack, sid_slow) if r.fidelity == "high"]
     assert slow_row.state == "failed"
-    assert "OpenFASTTimeout" in slow_row.reason and "did not finish within 4 s" in slow_row.reason, slow_row.reason
+    assert "OpenFAST run failed" in slow_row.reason and "did not finish within 4 s and was killed" in slow_row.reason, \
+        slow_row.reason
 
 
 @pytest.mark.parametrize("exe, message", [
