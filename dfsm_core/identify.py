@@ -878,6 +878,11 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
                       "duration_s": float(r.t[-1] - r.t[0])} for r in data],
         "library_version": __version__,
         "warm_started_from": prior.fingerprint() if prior is not None else None,
+        # range of each physical state over the training data (SI): closed-loop runs that leave
+        # it by far are failed as diverged (dfsm_core.simulate)
+        "state_range": {name: [float(np.min(np.hstack([r.X[j] for r in data]))),
+                               float(np.max(np.hstack([r.X[j] for r in data])))]
+                        for j, name in enumerate(st.states)},
     }
     return model
 

@@ -35,7 +35,7 @@ from .control.base import Commands, Controller, Measurements
 from .dfsm import DFSM
 from .timeseries import TimeSeries
 
-__all__ = ["DFSMPlant", "SimResult", "simulate", "recorded_state", "ENGINES"]
+__all__ = ["DFSMPlant", "SimResult", "simulate", "recorded_state", "check_band", "STATE_RANGE_FACTOR", "ENGINES"]
 
 
 class DFSMPlant:
@@ -88,6 +88,7 @@ class DFSMPlant:
         self._gs_row = st.states.index("gen_speed") if "gen_speed" in st.states else None
         op_speed = float(np.max(np.abs(model.x_op[:, self._gs_row]))) if self._gs_row is not None else 0.0
         self._gs_limit = overspeed_factor * op_speed if op_speed > 0 else np.inf
+        self._overspeed_factor = overspeed_factor
         self.gearbox_ratio = gearbox_ratio
         _src = {"gen_torque": 0, "pitch": 1, "wave": 2}
         self._usrc = np.array([_src[name] for name in st.inputs[1:]], dtype=np.int64)
@@ -202,7 +203,9 @@ class DFSMPlant:
     def _reason(self, code: int, j: int) -> str:
         if code == K.NOT_FINITE:
             return "state not finite"
-        return f"generator speed {self.x[j, self._gs_row]:.3g} rad/s beyond {self._gs_limit:.3g} rad/s"
+        rpm = 30.0 / np.pi
+        return (f"generator speed {self.x[j, self._gs_row] * rpm:.3g} rpm beyond {self._gs_limit * rpm:.3g} rpm "
+                f"({self._overspeed_factor:g} x the highest training operating point)")
 
     def outputs(self) -> dict[str, np.ndarray]:
         n = self.x.shape[0]
@@ -291,7 +294,7 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
              t0: float = 0.0, init: Mapping[str, np.ndarray] | None = None,
              record: tuple[str, ...] | None = None,
              progress: Callable[[float], None] | None = None,
-             engine: str = "auto") -> SimResult:
+             engine: str = "auto", limits="auto") -> SimResult:
     """Simulate ``n`` closed loops over the environment time series.
 
     Parameters
@@ -321,6 +324,14 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
         results as the generic loop); every other combination runs the generic loop, which
         calls ``plant.advance``, ``plant.outputs`` and ``controller.step`` per step.
         ``"generic"`` always runs the generic loop.
+    limits : "auto", OperatingLimits or None
+        The physical band outside which a simulation fails (see :func:`check_band`):
+        ``"auto"`` (default), when the plant is a :class:`DFSMPlant` (a surrogate can
+        diverge while its numbers stay finite), the controller's band
+        (:func:`~dfsm_core.control.limits.controller_limits`) and the model's training range
+        widened by :data:`STATE_RANGE_FACTOR`; an
+        :class:`~dfsm_core.control.limits.OperatingLimits` applies that band to any plant;
+        ``None`` checks nothing beyond the plant's own checks.
 
     Returns
     -------
@@ -328,6 +339,7 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}; got {engine!r}")
+    band = _band(plant, controller, limits)
     if "wind" not in env:
         raise DFSMError("environment: missing signal 'wind'")
     n_t = np.asarray(env["wind"]).shape[-1]
@@ -345,6 +357,9 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
     plant.reset(pw[:, 0], wave[:, 0], **init)
     out = dict(plant.outputs())
     names = record or tuple(out)
+    kept = names
+    if band:  # the band's signals are recorded whatever is asked for, then dropped
+        names = tuple(dict.fromkeys([*names, *(b[0] for b in band if b[0] in out)]))
     rec_block = np.empty((len(names), n, n_t))
     rec = {k: rec_block[j] for j, k in enumerate(names)}
     time = t0 + dt * np.arange(n_t)
@@ -388,10 +403,99 @@ def simulate(plant, controller: Controller, env: Mapping[str, np.ndarray], dt: f
     wall = _time.perf_counter() - t_wall
     failed = plant.failed()
     reasons = list(getattr(plant, "reasons", [""] * n))
+    if band:
+        check_band(rec, time, band, failed, failed_at, reasons)
     for i in np.flatnonzero(failed):
         for name in names:
             rec[name][i, np.searchsorted(time, failed_at[i]):] = np.nan
+    rec = {k: rec[k] for k in kept}
     return SimResult(time, rec, failed, reasons, failed_at, wall, engine=fused or "generic")
+
+
+# --------------------------------------------------------------------------- physical band
+
+#: Signal -> (label, factor to user units, unit) of failure reasons.
+_USER_UNITS = {
+    "gen_speed": ("generator speed", 30.0 / np.pi, "rpm"),
+    "gen_power": ("power", 1e-6, "MW"),
+    "pitch": ("pitch", 180.0 / np.pi, "deg"),
+    "ptfm_pitch": ("platform pitch", 180.0 / np.pi, "deg"),
+    "surge": ("platform surge", 1.0, "m"),
+    "heave": ("platform heave", 1.0, "m"),
+    "tt_disp": ("tower-top displacement", 1.0, "m"),
+}
+
+#: A state may leave its training range [lo, hi] by this many times its width before the
+#: run counts as diverged (far beyond what a change of controller does to a platform).
+STATE_RANGE_FACTOR = 4.0
+
+
+def _band(plant, controller, limits) -> list[tuple[str, float, float, str]]:
+    """The checks of :func:`check_band`: ``(signal, lower, upper, what the bound is)``."""
+    from .control.limits import OperatingLimits, controller_limits
+
+    if limits is None:
+        return []
+    if isinstance(limits, str):
+        if limits != "auto":
+            raise ValueError(f"limits must be 'auto', an OperatingLimits or None; got {limits!r}")
+        if not isinstance(plant, DFSMPlant):
+            return []
+        lim = controller_limits(controller)
+    elif isinstance(limits, OperatingLimits):
+        lim = limits
+    else:
+        raise TypeError(f"limits must be 'auto', an OperatingLimits or None; got {type(limits).__name__}")
+    band = []
+    if lim is not None:
+        band += [("gen_speed", lim.gen_speed_min, lim.gen_speed_max, f"the overspeed bound, {lim.basis}"),
+                 ("gen_power", lim.power_min, np.inf, "the negative-power tolerance"),
+                 ("pitch", lim.pitch_min, lim.pitch_max, "the actuator limits")]
+    else:
+        band.append(("gen_speed", 0.0, np.inf, ""))
+    if isinstance(plant, DFSMPlant):
+        for name, (lo, hi) in plant.model.meta.get("state_range", {}).items():
+            if name == "gen_speed" or not (np.isfinite(lo) and np.isfinite(hi)):
+                continue
+            w = max(hi - lo, 1e-9)
+            band.append((name, lo - STATE_RANGE_FACTOR * w, hi + STATE_RANGE_FACTOR * w,
+                         f"{STATE_RANGE_FACTOR:g} x the width of the training range beyond it"))
+    return band
+
+
+def check_band(rec: Mapping[str, np.ndarray], time: np.ndarray, band, failed: np.ndarray,
+               failed_at: np.ndarray, reasons: list[str]) -> None:
+    """Mark members whose recorded signals leave the band failed (in place).
+
+    ``rec`` maps signal -> ``(n, n_t)``; ``band`` lists ``(signal, lower, upper, what)``.
+    A member already failed keeps its failure unless the band was left earlier. The reason
+    is in user units, e.g. ``"generator speed -20.7 rpm below 0 rpm at t = 312 s"``.
+    """
+    for i in range(failed.size):
+        end = time.size if not failed[i] else int(np.searchsorted(time, failed_at[i]))
+        first, why = end, None
+        for name, lo, hi, what in band:
+            if name not in rec:
+                continue
+            v = rec[name][i, :first]
+            bad = np.flatnonzero((v < lo) | (v > hi))
+            if not bad.size:
+                continue
+            k = int(bad[0])
+            label, f, unit = _USER_UNITS.get(name, (name, 1.0, ""))
+            val = float(v[k])
+            if val < lo:
+                why = f"{label} {val * f:.3g} {unit} below {'0' if lo == 0 else f'{lo * f:.3g}'} {unit}"
+                if what and lo != 0:
+                    why += f" ({what})"
+            else:
+                why = f"{label} {val * f:.3g} {unit} above {hi * f:.3g} {unit}" + (f" ({what})" if what else "")
+            why += f" at t = {time[k]:.4g} s"
+            first = k
+        if why is not None:
+            failed[i] = True
+            failed_at[i] = time[first]
+            reasons[i] = why
 
 
 # --------------------------------------------------------------------------- compiled loops

@@ -58,6 +58,7 @@ from .._validation import DataError, DFSMError, DimensionError
 from ..turbine import RotorPerformance, read_rotor_performance
 from .base import Commands, Measurements
 from .discon import DisconFile, read_discon
+from .limits import OperatingLimits
 
 __all__ = ["FastRosco", "FastRoscoError", "WIND_ESTIMATORS"]
 
@@ -627,6 +628,8 @@ class FastRosco:
         self.wind_estimator = wind_estimator
         self.params = c = _load_params(d, strict)
         self.source = d.source
+        #: failure band of a closed loop with this controller (overspeed, pitch, power)
+        self.limits = OperatingLimits.from_discon(d)
         self._measured_wind = wind_estimator == "measured"
         self._rotor = None
         if c.WE_Mode > 0 and not self._measured_wind:

@@ -79,6 +79,7 @@ import numpy as np
 
 from .._validation import DataError, DimensionError
 from .base import Commands, Measurements
+from .limits import OperatingLimits
 
 __all__ = [
     "RoscoController",
@@ -425,6 +426,10 @@ class RoscoController:
         if not self.discon_path.is_file():
             raise FileNotFoundError(errno.ENOENT, "discon_path: ROSCO parameter file not found",
                                     str(self.discon_path))
+        try:  # failure band of a closed loop with this controller (overspeed, pitch, power)
+            self.limits = OperatingLimits.from_path(self.discon_path)
+        except (DataError, ValueError, OSError):
+            self.limits = None  # ROSCO itself reports what is wrong with the file
         if lib_path is None:
             self.lib_path = default_library_path().resolve()
         else:

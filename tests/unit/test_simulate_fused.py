@@ -62,7 +62,10 @@ def test_fast_rosco_loop_equals_generic_with_one_member_diverging(discon):
     runs = {}
     for engine in ("generic", "auto"):
         plant, ctrl = DFSMPlant(model), FastRosco(discon, DT, 3)
-        runs[engine] = (simulate(plant, ctrl, env, DT, engine=engine), plant, ctrl)
+        # limits=None: the plant's own check inside the compiled loop (the physical band is
+        # checked after either loop; with it this synthetic member fails at t = 0, its
+        # unstable steady state having a negative generator speed)
+        runs[engine] = (simulate(plant, ctrl, env, DT, engine=engine, limits=None), plant, ctrl)
     (gen, p_gen, c_gen), (fus, p_fus, c_fus) = runs["generic"], runs["auto"]
     assert gen.engine == "generic" and fus.engine == "fast"
     # the 16.5 m/s member fails by divergence, the others finish
