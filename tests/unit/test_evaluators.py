@@ -146,6 +146,19 @@ def test_failed_simulation_gives_nan_and_reason(hf, trained):
         assert x.cases[0]["failed"] is True
 
 
+def test_silently_diverging_low_fidelity_point_is_failed_not_a_number(hf, trained):
+    # every state stays finite and stable, but the power output goes negative by tens of MW:
+    # before the physical band this was a number the optimizer could pick
+    model, _ = trained
+    bad = copy.deepcopy(model)
+    bad.y0[:, bad.structure.outputs.index("gen_power")] -= 40e6
+    ev = hf.replace(model=bad)
+    r = ev.evaluate([X0], "low")[0]
+    assert r.failed and "power -" in r.reason and "MW below" in r.reason
+    assert all(math.isnan(v) for v in r.metrics.values())
+    assert ev.replace(model=model).evaluate([X0], "low")[0].reason is None
+
+
 def test_simulator_exception_does_not_escape_the_batch(hf, monkeypatch):
     ev = hf.replace()
 
