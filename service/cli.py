@@ -114,6 +114,15 @@ def fit(
               f"(at {model.report['max_real_eig_at']:.2f} m/s); construction {model.report['construction_s']:.2f} s")
 
 
+def _controller_output_to_stderr():
+    """ROSCO prints its banner and warnings on the process's stdout (file descriptor 1):
+    forward them to stderr, so stdout holds only what the command prints (one JSON document
+    with ``--json``)."""
+    from dfsm_core.control.rosco import forward_stdout
+
+    return forward_stdout(2)
+
+
 def _controller_factory(kind: str, discon: Path):
     if not discon.exists():
         _fail(f"--discon: file not found: {discon}")
@@ -149,7 +158,8 @@ def validate(
     try:
         model = DFSM.load(model_path)
         runs = [read_run(p) for p in data]
-        report = validate_dfsm(model, runs, make, t_start=t_start)
+        with _controller_output_to_stderr():
+            report = validate_dfsm(model, runs, make, t_start=t_start)
     except (DFSMError, ValueError, OSError) as exc:
         _fail(str(exc))
     result = {"summary": report.summary(), "runs": report.runs}
@@ -219,11 +229,12 @@ def simulate(
                   disable=as_json or not err.is_terminal) as progress:
         task = progress.add_task("", total=len(groups))
         for idx in groups:
-            ctrl = make(dt, len(idx))
-            try:
-                res = run_sim(DFSMPlant(model), ctrl, {k: v[idx] for k, v in env.items()}, dt)
-            finally:
-                ctrl.close()
+            with _controller_output_to_stderr():
+                ctrl = make(dt, len(idx))
+                try:
+                    res = run_sim(DFSMPlant(model), ctrl, {k: v[idx] for k, v in env.items()}, dt)
+                finally:
+                    ctrl.close()
             for j, i in enumerate(idx):
                 c = cases[i]
                 row = {"mean_wind": c.mean_wind, "seed": c.seed, "failed": bool(res.failed[j]), "reason": res.reasons[j]}

@@ -63,11 +63,13 @@ record    dir   meaning
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import importlib.util
 import logging as _logging
 import math
+import os
 import re
 import shutil
 import sys
@@ -87,6 +89,7 @@ __all__ = [
     "AVRSWAP_SIZE",
     "default_library_path",
     "read_discon_value",
+    "forward_stdout",
 ]
 
 log = _logging.getLogger(__name__)
@@ -221,6 +224,40 @@ def _flush_fortran_units() -> None:
                 fn.restype = None
                 fn(None)  # FLUSH with no unit: all units
                 return
+
+
+@contextlib.contextmanager
+def forward_stdout(target: int = 2):
+    """Send what is written to file descriptor 1 to ``target`` (default 2, stderr) meanwhile.
+
+    ROSCO (Fortran) prints its banner and warnings straight to the process's stdout, below
+    Python's ``sys.stdout``; a command whose stdout must be one JSON document runs the
+    controller inside this. Python's and the Fortran runtime's buffers are flushed at both
+    ends, so nothing written inside lands on stdout later.
+    """
+    try:
+        sys.stdout.flush()
+    except Exception:  # noqa: BLE001 - a closed or replaced stream
+        pass
+    try:
+        saved = os.dup(1)
+    except OSError:  # no fd 1 (embedded interpreter): nothing to forward
+        yield
+        return
+    try:
+        os.dup2(target, 1)
+        yield
+    finally:
+        try:
+            sys.stdout.flush()
+        except Exception:  # noqa: BLE001
+            pass
+        try:
+            _flush_fortran_units()
+        except Exception:  # noqa: BLE001 - flushing is best effort
+            pass
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def _dlclose(lib: ctypes.CDLL) -> None:

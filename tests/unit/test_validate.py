@@ -89,3 +89,29 @@ def test_cli_simulate_batched_cases(openfast_dir, tmp_path):
         assert 13e6 < c["mean_power"] < 16e6  # above rated: near 15 MW
         assert c["gen_speed_max"] < 1.25 * 7.56 * np.pi / 30 * 1.2
     assert len(list((tmp_path / "sim").glob("*.csv"))) == 4
+
+
+def test_cli_json_stdout_is_one_document_with_the_real_rosco(openfast_dir, tmp_path):
+    """ROSCO prints its banner on file descriptor 1; with --json stdout must parse as one
+    JSON document, so a real process is run (CliRunner captures sys.stdout, not fd 1)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    model = tmp_path / "of.dfsm.npz"
+    train = [str(openfast_dir / f) for f in ("U12_S12001.outb", "U14_S14001.outb", "U16_S16001.outb")]
+    res = CliRunner().invoke(app, ["fit", *train, "-o", str(model), "--json"])
+    assert res.exit_code == 0, res.output
+    discon = str(openfast_dir / "DISCON.IN")
+    cmds = [["validate", str(model), str(openfast_dir / "U14_S14003.outb"), "--controller", "rosco",
+             "--discon", discon, "--json"],
+            ["simulate", str(model), "--wind", "14", "--duration", "150", "--transient", "50", "--dt", "0.05",
+             "--controller", "rosco", "--discon", discon, "--json"]]
+    for cmd in cmds:
+        p = subprocess.run([sys.executable, "-m", "service.cli", *cmd], cwd=root, capture_output=True, text=True,
+                           timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        doc = json.loads(p.stdout)  # the whole of stdout, nothing before or after
+        assert ("summary" in doc) if cmd[0] == "validate" else ("cases" in doc)
+        assert "ROSCO" in p.stderr  # the banner was forwarded, not lost
