@@ -12,8 +12,9 @@ speed or power went negative).
 
     python -m benchmarks.controller_ranking [--judge seed3|seed1] [--emphasis F G]
 
-``--judge seed1`` replays the seed-1 (training) runs instead: a development check that does
-not look at seed 3. Last line: one JSON object; top-level figures are those of the
+``--judge seed1`` replays the seed-1 (training) runs instead, ``--judge loo`` too but each
+of the six DOE designs with a model fitted without that design's runs (leave one controller
+out): development checks that do not look at seed 3. Last line: one JSON object; top-level figures are those of the
 all-controller fit, ``nominal_only`` holds the same figures for the nominal-only fit.
 """
 from __future__ import annotations
@@ -70,12 +71,14 @@ def judge_runs(data, judge: str) -> dict[str, list]:
     return out
 
 
-def evaluate(model, runs_by_design: dict[str, list], data) -> dict:
+def evaluate(model, runs_by_design: dict[str, list], data, models: dict | None = None) -> dict:
+    """``models`` (design -> model) replays each design with its own model (leave-one-out)."""
     rows = []
     for kk, runs in runs_by_design.items():
         discon = data / "rosco-tuning" / f"DISCON_{kk}.IN"
+        m = models[kk] if models else model
         with quiet_fortran():
-            rep = validate_dfsm(model, runs, lambda dt, n: RoscoController(discon, dt, n=n))
+            rep = validate_dfsm(m, runs, lambda dt, n: RoscoController(discon, dt, n=n))
         for w, entry, res in zip(WINDS, rep.runs, rep.results):
             gs = res.outputs["gen_speed"][0]
             pw = res.outputs["gen_power"][0]
@@ -129,11 +132,15 @@ def evaluate(model, runs_by_design: dict[str, list], data) -> dict:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_fit_options(ap)
-    ap.add_argument("--judge", choices=("seed3", "seed1"), default="seed3",
-                    help="runs to replay: seed 3 (judging) or the seed-1 training runs (development)")
+    ap.add_argument("--fit-json", default=None, help="further FitSpec fields as a JSON object (development)")
+    ap.add_argument("--judge", choices=("seed3", "seed1", "loo"), default="seed3",
+                    help="runs to replay: seed 3 (judging), the seed-1 training runs (development), or "
+                         "'loo': seed 1, each DOE design replayed by a model fitted without its runs")
     ap.add_argument("--only", choices=("both", "nominal", "all"), default="both", help="which fits to run")
     args = ap.parse_args(argv)
     fit = fit_options(args)
+    if args.fit_json:
+        fit.update(json.loads(args.fit_json))
     data = shared_data()
     judge = judge_runs(data, args.judge)
     result: dict = {}
@@ -146,7 +153,12 @@ def main(argv=None) -> dict:
         fit_s = time.perf_counter() - t0
         print(f"\n== {label}: DFSM fitted on {len(train)} runs in {fit_s:.1f} s; "
               f"max Re(eig) {model.report['max_real_eig_grid']:+.4f} 1/s")
-        r = evaluate(model, judge, data)
+        models = None
+        if args.judge == "loo" and not nominal_only:  # each DOE design by a model that never saw it
+            models = {kk: model if kk == "00" else fit_dfsm(
+                [r for r in train if r.meta["controller"] != f"DISCON_{kk}"], FitSpec.from_dict(dict(fit)))
+                for kk in DESIGNS}
+        r = evaluate(model, judge, data, models)
         r["fit_s"] = round(fit_s, 1)
         r["n_train"] = len(train)
         result[label] = r
