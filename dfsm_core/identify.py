@@ -231,11 +231,12 @@ class RunData:
     source: str
     mean_wind: float
     sha256: str | None = None
+    controller: str | None = None  # label of the controller the run was made with (meta["controller"])
 
     def decimate(self, k: int) -> "RunData":
         s = slice(None, None, k)
         return RunData(self.t[s], self.X[:, s], self.Xdot[:, s], self.U[:, s], self.Y[:, s], self.source,
-                       self.mean_wind, self.sha256)
+                       self.mean_wind, self.sha256, self.controller)
 
 
 def _lag_filter(u: np.ndarray, dt: float, tau: float) -> np.ndarray:
@@ -288,8 +289,9 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     Y = ts.stack(structure.outputs)
     nominal = ts.meta.get("nominal_wind")
     mean_wind = float(nominal) if nominal is not None else float(np.mean(U[0, keep]))
+    ctrl = ts.meta.get("controller")
     return RunData(t[keep], X[:, keep], Xdot[:, keep], U[:, keep], Y[:, keep], ts.source,
-                   mean_wind, ts.meta.get("sha256"))
+                   mean_wind, ts.meta.get("sha256"), None if ctrl is None else str(ctrl))
 
 
 # --------------------------------------------------------------------------- per-bin math
@@ -766,11 +768,30 @@ def _fit_bin(bp: _BinProblem, spec: FitSpec, neighbour: dict | None, s_points: S
         rep["sim_cost_before_refine"] = sim_before
         rep["sim_cost"] = _sim_cost(win, bp, Theta)
     rep["modes"] = modal_summary(A)
+    rep["controllers"] = _controller_split(bp, Theta, CDy)
     rep["solve_s"] = _time.perf_counter() - t0
     X = np.hstack([r.X for r in bp.runs])
     U = np.hstack([r.U for r in bp.runs])
     return {"Theta": Theta, "A": A, "B": B, "c": c, "C": C, "D": D, "y0": y0, "report": rep,
             "u_op": U.mean(axis=1), "x_op": X.mean(axis=1)}
+
+
+def _controller_split(bp: _BinProblem, Theta: np.ndarray, CDy: np.ndarray) -> dict:
+    """Per controller label: runs, samples and the fitted model's equation and output errors on
+    that controller's samples alone (normalized by the bin's spread, as ``nrmse_xdot``)."""
+    labels = [r.controller or "(unlabelled)" for r in bp.runs]
+    edges = np.cumsum([0] + [r.t.size for r in bp.runs])
+    ys = bp.Y.std(axis=1)
+    ys[ys == 0] = 1.0
+    out = {}
+    for lab in dict.fromkeys(labels):
+        cols = np.concatenate([np.arange(edges[j], edges[j + 1]) for j, l in enumerate(labels) if l == lab])
+        Phi, T, Y = bp.Phi[:, cols], bp.T[:, cols], bp.Y[:, cols]
+        e_x = np.sqrt(np.mean((Theta @ Phi - T) ** 2, axis=1)) / bp.st_t
+        e_y = np.sqrt(np.mean((CDy @ Phi - Y) ** 2, axis=1)) / ys
+        out[lab] = {"n_runs": labels.count(lab), "n_samples": int(cols.size),
+                    "nrmse_xdot": float(np.mean(e_x)), "nrmse_y": float(np.mean(e_y))}
+    return out
 
 
 def _group(runs: list[RunData], width: float) -> dict[float, list[RunData]]:
@@ -865,7 +886,20 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
     if not worst <= -spec.margin:  # cannot happen: every bin and interval was checked densely
         raise DFSMError(f"internal: fitted model has an eigenvalue with real part {worst:.3g} 1/s at "
                         f"wind {at:.2f} m/s (margin {spec.margin:g})")
+    split: dict = {}
+    for i in order:
+        for lab, v in results[i]["report"]["controllers"].items():
+            d = split.setdefault(lab, {"n_runs": 0, "n_samples": 0, "winds": [], "_x": 0.0, "_y": 0.0})
+            d["n_runs"] += v["n_runs"]
+            d["n_samples"] += v["n_samples"]
+            d["winds"].append(float(winds[i]))
+            d["_x"] += v["nrmse_xdot"] * v["n_samples"]
+            d["_y"] += v["nrmse_y"] * v["n_samples"]
+    controllers = {lab: {"n_runs": d["n_runs"], "n_samples": d["n_samples"], "winds": d["winds"],
+                         "nrmse_xdot": d["_x"] / d["n_samples"], "nrmse_y": d["_y"] / d["n_samples"]}
+                   for lab, d in split.items()}
     model.report = {
+        "controllers": controllers,
         "bins": [results[i]["report"] for i in order],
         "max_real_eig_grid": worst,
         "max_real_eig_at": at,
@@ -875,7 +909,7 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
     model.meta = {
         "fit_spec": spec.to_dict(),
         "training": [{"source": r.source, "sha256": r.sha256, "mean_wind": r.mean_wind,
-                      "duration_s": float(r.t[-1] - r.t[0])} for r in data],
+                      "duration_s": float(r.t[-1] - r.t[0]), "controller": r.controller} for r in data],
         "library_version": __version__,
         "warm_started_from": prior.fingerprint() if prior is not None else None,
         # range of each physical state over the training data (SI): closed-loop runs that leave

@@ -125,6 +125,8 @@ __all__ = [
     "build_study",
     "run_study",
     "fit_dfsm_at",
+    "training_design",
+    "DEFAULT_DESIGN_POINTS",
     "run_multifidelity_stages",
 ]
 
@@ -380,6 +382,11 @@ class LoadCaseSpec:
         return [[c.seed for c in lcs if c.mean_wind == w] for w in self.mean_winds]
 
 
+#: Controller points of a study's DFSM training design besides ``dfsm.build.at`` (the
+#: spec's ``dfsm.build.design_points``), see :func:`training_design`.
+DEFAULT_DESIGN_POINTS = 4
+
+
 @dataclass(frozen=True)
 class DFSMBuildSpec:
     """Which high-fidelity runs a DFSM is fitted (or updated) on."""
@@ -391,10 +398,19 @@ class DFSMBuildSpec:
     transient: float | None = None
     fit: dict = field(default_factory=dict)
     prior_weight: float = 1e-2
+    #: controller points of the training design besides ``at`` (space-filling in the
+    #: variables' box); ``None``: :data:`DEFAULT_DESIGN_POINTS` for a build, 0 for an update
+    design_points: int | None = None
+
+    def n_design_points(self, update: bool = False) -> int:
+        if self.design_points is not None:
+            return int(self.design_points)
+        return 0 if update else DEFAULT_DESIGN_POINTS
 
     @classmethod
     def parse(cls, d: Any, path: str, *, update: bool = False) -> "DFSMBuildSpec":
-        allowed = ["at", "mean_winds", "seeds", "duration", "transient", "fit"] + (["prior_weight"] if update else [])
+        allowed = ["at", "mean_winds", "seeds", "duration", "transient", "fit", "design_points"] + (
+            ["prior_weight"] if update else [])
         d = _mapping(d, path, allowed)
         kw: dict[str, Any] = {}
         at = d.get("at", "x0")
@@ -424,6 +440,8 @@ class DFSMBuildSpec:
         kw["fit"] = fit
         if update and "prior_weight" in d:
             kw["prior_weight"] = _num(d["prior_weight"], f"{path}.prior_weight", nonneg=True)
+        if d.get("design_points") is not None:
+            kw["design_points"] = _int(d["design_points"], f"{path}.design_points", 0)
         return cls(**kw)
 
     def load_cases(self, base: LoadCaseSpec) -> LoadCaseSet:
@@ -959,7 +977,27 @@ def _emit(progress: Progress | None, event: str, **info: Any) -> None:
         progress(event, info)
 
 
-def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
+def training_design(spec: "StudySpec", build: "DFSMBuildSpec", *, update: bool = False) -> list[dict[str, float]]:
+    """The controller points a study's DFSM is trained on: the build point (``x_init``) first,
+    then ``build.design_points`` points spread over the variables' box (greedy maximin, away
+    from ``x_init`` and each other; deterministic)."""
+    from .optimize.doe import space_filling
+
+    first = _build_point(spec, build)
+    k = build.n_design_points(update)
+    if k == 0:
+        return [first]
+    problem = spec.problem()
+    u0 = problem.to_unit(first, "dfsm.build.at", check_bounds=False)
+    unit = space_filling(problem, k, include=[np.clip(u0, 0.0, 1.0)], seed=0)
+    return [first] + [{**first, **problem.from_unit(u)} for u in unit]
+
+
+def _point_label(j: int) -> str:
+    return "x_init" if j == 0 else f"design_{j}"
+
+
+def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float] | Sequence[Mapping[str, float]], *,
                 load_cases: LoadCaseSet | None = None, fit: Mapping[str, Any] | None = None,
                 update_from: DFSM | None = None, prior_weight: float = 1e-2,
                 progress: Progress | None = None) -> tuple[DFSM, dict]:
@@ -969,8 +1007,12 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
     ----------
     evaluator : ControllerEvaluator
         Supplies the plant, the controller tuning and the cache.
-    point : dict
-        Controller point the training runs are simulated at (e.g. ``x0``).
+    point : dict or list of dict
+        Controller point the training runs are simulated at (e.g. ``x0``), or several (a
+        training design, :func:`training_design`): the runs of all are fitted together, each
+        labelled with its point (``meta["controller"]``: ``x_init``, ``design_1``, ...; the fit
+        report's ``controllers`` split). A failed run of a design point other than the first
+        drops that point (``info["dropped"]``); a failed first point fails the fit.
     load_cases : LoadCaseSet, optional
         Training cases; default the evaluator's own (the runs are then also the cached
         high-fidelity evaluation of ``point`` and count in ``evaluator.n_simulated``).
@@ -997,11 +1039,25 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
         The training runs failed, or the fit refused them (too short, missing signals).
     """
     ev = evaluator if load_cases is None else evaluator.replace(load_cases=load_cases)
+    points = [dict(point)] if isinstance(point, Mapping) else [dict(p) for p in point]
+    if not points:
+        raise StudyError("dfsm: no training point given")
     t0 = time.perf_counter()
-    res, runs = ev.simulate_runs(point, "high")
+    runs, dropped, res = [], [], None
+    for j, p in enumerate(points):
+        r, rs = ev.simulate_runs(p, "high")
+        if j == 0:
+            res = r
+        if r.failed or not rs:
+            if j == 0:
+                raise StudyError(f"dfsm: the high-fidelity training runs at {p} failed: {r.reason}")
+            dropped.append({"point": p, "reason": r.reason})
+            continue
+        for ts in rs:
+            ts.meta["controller"] = _point_label(j)
+            ts.meta["design_point"] = dict(p)
+        runs.extend(rs)
     hf_s = time.perf_counter() - t0
-    if res.failed or not runs:
-        raise StudyError(f"dfsm: the high-fidelity training runs at {dict(point)} failed: {res.reason}")
     fit = dict(fit or {})
     fit.setdefault("transient", min(c.transient for c in ev.load_cases))
     spec = FitSpec.from_dict(dict(fit))
@@ -1014,9 +1070,10 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
         raise StudyError(f"dfsm: fitting on {len(runs)} high-fidelity run(s) failed: {exc}") from None
     fit_s = time.perf_counter() - t1
     info = {"hf_runs": len(runs), "hf_s": hf_s, "fit_s": fit_s, "result": res, "margin": margin,
+            "points": points, "dropped": dropped,
             "max_real_eig_grid": float(model.report.get("max_real_eig_grid", float("nan"))),
             "winds": [float(w) for w in model.winds], "updated": update_from is not None,
-            "cases": len(ev.load_cases), "duration": float(max(c.duration for c in ev.load_cases))}
+            "cases": len(ev.load_cases) * len(points), "duration": float(max(c.duration for c in ev.load_cases))}
     if ev is not evaluator:
         evaluator.training.append({k: v for k, v in info.items() if k != "result"})
     _emit(progress, "dfsm_built", **{k: v for k, v in info.items() if k != "result"})
@@ -1073,7 +1130,7 @@ def build_study(spec: StudySpec, progress: Progress | None = None, *,
             build = spec.dfsm.build or DFSMBuildSpec()
             lcs = build.load_cases(spec.load_cases)
             same = lcs.key() == ev.load_cases.key()
-            model, _ = fit_dfsm_at(ev, _build_point(spec, build), load_cases=None if same else lcs,
+            model, _ = fit_dfsm_at(ev, training_design(spec, build), load_cases=None if same else lcs,
                                    fit=build.fit, progress=progress)
         ev = ev.replace(model=model, keep_counts=True)
     return BuiltStudy(problem, ev, dict(spec.x0))

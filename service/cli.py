@@ -42,7 +42,9 @@ def _load_spec(path: Optional[Path]) -> dict:
 
 @app.command()
 def fit(
-    data: List[Path] = typer.Argument(..., help="Training runs: OpenFAST .outb/.out, .csv or .parquet."),
+    data: List[str] = typer.Argument(..., help="Training runs: OpenFAST .outb/.out, .csv or .parquet; "
+                                     "LABEL=PATH names the controller a run was made with (runs of several "
+                                     "controllers are fitted together; the report splits the fit by label)."),
     output: Path = typer.Option(..., "-o", "--output", help="Model file to write (.dfsm.npz)."),
     spec_file: Optional[Path] = typer.Option(None, "--spec", help="YAML/JSON file of FitSpec fields."),
     wind: str = typer.Option("auto", help="Wind input and scheduling variable: 'auto' (rotor-free when the runs have "
@@ -73,7 +75,13 @@ def fit(
         if winds[wind] is not None:
             rest = tuple(spec.inputs[1:]) if spec.inputs else ("gen_torque", "pitch", "wave")
             spec.inputs = (winds[wind],) + rest
-        runs = [read_run(p) for p in data]
+        runs = []
+        for item in data:
+            label, path = _labelled(item)
+            ts = read_run(path)
+            if label is not None:
+                ts.meta["controller"] = label
+            runs.append(ts)
         spec = spec.resolved(runs)
     except (DFSMError, ValueError, TypeError) as exc:
         _fail(str(exc))
@@ -110,8 +118,26 @@ def fit(
                       f"{md['max_real']:+.4f}", f"{_mean(b['nrmse_xdot']):.3f}", f"{_mean(b['nrmse_y']):.3f}",
                       "-" if sim is None else f"{_mean(sim):.3f}", modes, f"{b['solve_s']:.2f}")
     out.print(table)
+    ctrls = model.report.get("controllers", {})
+    if len(ctrls) > 1:
+        split = Table(title="fit by controller (errors of the fitted model on each controller's runs)")
+        for col in ("controller", "runs", "bins [m/s]", "NRMSE xdot", "NRMSE y"):
+            split.add_column(col, justify="right")
+        for lab, c in ctrls.items():
+            split.add_row(lab, str(c["n_runs"]), " ".join(f"{w:.1f}" for w in c["winds"]),
+                          f"{c['nrmse_xdot']:.3f}", f"{c['nrmse_y']:.3f}")
+        out.print(split)
     out.print(f"max real eigenvalue over the scheduled range: {model.report['max_real_eig_grid']:+.5f} 1/s "
               f"(at {model.report['max_real_eig_at']:.2f} m/s); construction {model.report['construction_s']:.2f} s")
+
+
+def _labelled(item: str) -> tuple[Optional[str], Path]:
+    """``LABEL=PATH`` -> (label, path); a plain path (or one that exists as written) -> (None, path)."""
+    if "=" in item and not Path(item).exists():
+        label, _, path = item.partition("=")
+        if label.strip() and path:
+            return label.strip(), Path(path)
+    return None, Path(item)
 
 
 def _controller_output_to_stderr():

@@ -163,9 +163,11 @@ def submit_model(session: Session, team_id: int, dataset_ids: Sequence[int], *, 
             raise repo.NotFound(f"Dataset not found (dataset_ids[{i}]: {ds_id})") from None
         if not ds.files:  # pragma: no cover - an upload always has files
             raise ValueError(f"dataset_ids[{i}]: dataset {ds_id} has no files")
+        # one dataset = the runs of one controller: the fit report splits the fit by it
+        label = ds.name if ds.name not in names else f"{ds.name} (dataset {ds.id})"
         names.append(ds.name)
         files.extend({"dataset_id": ds.id, "file_id": f.id, "filename": f.filename, "sha256": f.sha256,
-                      "artifact_path": f.artifact_path} for f in ds.files)
+                      "artifact_path": f.artifact_path, "controller": label} for f in ds.files)
     model_name = (name or "").strip() or f"dfsm of {', '.join(names)}"[:200]
     spec = {"dataset_ids": ids, "fit": fit_fields, "files": files}
     return repo.create_model(session, team_id, model_name, spec, dataset_id=ids[0])

@@ -75,6 +75,8 @@ def _read_training(ctx: Any, files: list) -> list:
             raise type(exc)(str(exc).replace(str(path), name)) from None
         ts.source = name  # every later message (too short, missing channel) names the client's file
         ts.meta["dataset_id"] = f.get("dataset_id")
+        # the controller the runs were made with: the dataset's label (the report's per-controller split)
+        ts.meta["controller"] = f.get("controller") or f"dataset {f.get('dataset_id')}"
         runs.append(ts)
     return runs
 

@@ -360,12 +360,19 @@ def _step(ctx: Context, study_id: int, token: str, snap: _Snapshot, redispatch: 
                     if plan.hf_deferred:
                         _close_hf_requests(s, study_id, flat)
                     if kind == "dfsm_rows":
-                        bad = [rows[i] for i in flat if rows[i].state == _EV_FAILED]
+                        # the build point's runs must all succeed; a design point with a failed
+                        # run is dropped from the training set (its reason kept)
+                        bad = [rows[i] for i in pend["rows"][0] if rows[i].state == _EV_FAILED]
                         if bad:
                             reason = (f"dfsm: the high-fidelity training run at {bad[0].design_point} "
                                       f"failed: {bad[0].reason}")
                             return _finish_failed(ctx, s, study_id, token, snap, env, reason)
-                        env["dfsm"] = {**(env.get("dfsm") or {}), "rows": flat}
+                        keep = [g for g in pend["rows"] if all(rows[i].state == _EV_DONE for i in g)]
+                        dropped = [{"point": p, "reason": next(rows[i].reason for i in g if rows[i].state != _EV_DONE)}
+                                   for p, g in zip(pend["points"], pend["rows"]) if g not in keep]
+                        env["dfsm"] = {**(env.get("dfsm") or {}), "rows": [i for g in keep for i in g],
+                                       "groups": keep, "dropped": dropped,
+                                       "points": [p for p, g in zip(pend["points"], pend["rows"]) if g in keep]}
                         env["pending"] = {"seq": next_seq(), "kind": "fit"}
                         env["lf_reply"] = None
                         changed = True
@@ -384,10 +391,14 @@ def _step(ctx: Context, study_id: int, token: str, snap: _Snapshot, redispatch: 
                     env["phase"] = "optimize"
                     changed = True
                 else:
-                    ids = _create_rows(s, plan, snap.team_id, study_id, tr.point, tr.load_cases)
-                    new_rows.extend(ids)
-                    env.setdefault("rows", []).extend(i for i in ids if i not in env["rows"])
-                    env["pending"] = {"seq": next_seq(), "kind": "dfsm_rows", "points": [tr.point], "rows": [ids]}
+                    groups = []
+                    for p in tr.points or (tr.point,):
+                        ids = _create_rows(s, plan, snap.team_id, study_id, p, tr.load_cases)
+                        new_rows.extend(ids)
+                        env.setdefault("rows", []).extend(i for i in ids if i not in env["rows"])
+                        groups.append(ids)
+                    env["pending"] = {"seq": next_seq(), "kind": "dfsm_rows",
+                                      "points": [dict(p) for p in tr.points or (tr.point,)], "rows": groups}
                     changed = True
                     continue
             if driver is None:
@@ -752,15 +763,19 @@ class _StoredRuns:
     returns the training runs the HF rows stored, so the fit (FitSpec defaults, stability
     retries with other margins) is exactly the library's, on exactly the same runs."""
 
-    def __init__(self, runs: list, load_cases: Any):
+    def __init__(self, runs: list, load_cases: Any, by_point: Optional[list] = None):
         self.runs = runs
         self.load_cases = load_cases
         self.training: list = []
+        self._by_point = by_point  # [(point, runs)] of a training design, in order
 
     def simulate_runs(self, point: Mapping[str, float], fidelity: str = "high", **kw: Any):
         from dfsm_core.optimize import EvalResult
 
-        return EvalResult(metrics={"stored_runs": float(len(self.runs))}), list(self.runs)
+        runs = self.runs
+        if self._by_point is not None:
+            runs = next(rs for p, rs in self._by_point if p == dict(point))
+        return EvalResult(metrics={"stored_runs": float(len(runs))}), list(runs)
 
 
 def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
@@ -773,17 +788,20 @@ def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
     if tr is None:
         raise RuntimeError("the study needs no DFSM fit")
     ids = (env.get("dfsm") or {}).get("rows") or []
+    groups = (env.get("dfsm") or {}).get("groups") or [ids]
+    points = (env.get("dfsm") or {}).get("points") or [tr.point]
     with session_scope(ctx.sessions) as s:
         rows = _rows_by_id(s, ids)
-        paths = []
+        paths = {}
         for i in ids:
             art = (rows[i].artifacts or {}).get("timeseries") if i in rows else None
             if not art:
                 raise RuntimeError(f"training row {i} has no stored time series")
-            paths.append(art)
-    runs = [load_series(ctx.artifacts, p) for p in paths]
+            paths[i] = art
+    runs = {i: load_series(ctx.artifacts, p) for i, p in paths.items()}
+    by_point = [(p, [runs[i] for i in g]) for p, g in zip(points, groups)]
     t0 = time.perf_counter()
-    model, info = fit_dfsm_at(_StoredRuns(runs, tr.load_cases), tr.point, fit=dict(tr.fit))
+    model, info = fit_dfsm_at(_StoredRuns(list(runs.values()), tr.load_cases, by_point), points, fit=dict(tr.fit))
     fit_s = time.perf_counter() - t0
     rel = _store_model(ctx, model)
     return {"artifact": rel, "fingerprint": model.fingerprint(), "fit_s": fit_s, "rows": ids,
@@ -811,7 +829,8 @@ def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping) ->
 
     tr = training(snap.spec)
     row = repo.create_model(s, snap.team_id, f"{snap.name} (fitted by study {study_id})",
-                            {"training": {"point": tr.point, "load_cases": tr.load_cases.to_dict(), "fit": tr.fit},
+                            {"training": {"point": tr.point, "points": [dict(p) for p in tr.points],
+                                          "load_cases": tr.load_cases.to_dict(), "fit": tr.fit},
                              "study_id": study_id})
     repo.claim_model(s, row.id, f"study {study_id}")
     repo.finish_model(s, row.id, "done", fit_report={k: v for k, v in model.items() if k != "rows"},

@@ -44,11 +44,13 @@ def normalize_spec(d: Any, base_dir: str | Path | None = None) -> dict:
 
 @dataclass(frozen=True)
 class Training:
-    """The HF runs a study's DFSM is fitted on: a point, load cases and FitSpec fields."""
+    """The HF runs a study's DFSM is fitted on: the points of the training design (``point``,
+    the build point, first), load cases and FitSpec fields."""
 
     point: dict
     load_cases: Any  # LoadCaseSet
     fit: dict
+    points: tuple = ()  # every training point, ``point`` first (dfsm_core.studies.training_design)
 
 
 def _spec(spec: Any):
@@ -59,14 +61,15 @@ def _spec(spec: Any):
 
 def training(spec: Any) -> Optional[Training]:
     """The DFSM training runs of a study, or ``None`` when it needs no fit."""
-    from dfsm_core.studies import DFSMBuildSpec
+    from dfsm_core.studies import DFSMBuildSpec, training_design
 
     s = _spec(spec)
     if s.fidelity == "high" or s.dfsm.model is not None:
         return None
     build = s.dfsm.build or DFSMBuildSpec()
-    point = dict(s.x0) if build.at == "x0" else {**s.x0, **build.at}
-    return Training(point=point, load_cases=build.load_cases(s.load_cases), fit=dict(build.fit))
+    points = training_design(s, build)
+    return Training(point=points[0], load_cases=build.load_cases(s.load_cases), fit=dict(build.fit),
+                    points=tuple(points))
 
 
 def plan_from_spec(spec: Mapping[str, Any], model_path: str | Path | None = None) -> ControllerPlan:

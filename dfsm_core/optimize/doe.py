@@ -19,6 +19,7 @@ from .problem import EvalResult, Evaluator, FIDELITIES, Problem, ProblemError
 __all__ = [
     "full_factorial",
     "latin_hypercube",
+    "space_filling",
     "design_points",
     "results_table",
     "run_doe",
@@ -97,6 +98,38 @@ def latin_hypercube(problem_or_n: Problem | int, n_samples: int, *, seed: int = 
         jitter = 0.5 if centered else rng.random(int(n_samples))
         out[:, j] = (perm + jitter) / n_samples
     return out
+
+
+def space_filling(problem_or_n: Problem | int, n_samples: int, *, include: Sequence[Sequence[float]] = (),
+                  seed: int = 0, n_candidates: int = 256) -> np.ndarray:
+    """``n_samples`` points of the unit box spread away from each other and from ``include``.
+
+    Greedy maximin over a Latin hypercube of ``n_candidates`` candidates (reproducible from
+    ``seed``): each new point is the candidate farthest from the points chosen so far and
+    from ``include`` (e.g. the initial point, which a training design starts from).
+
+    Returns
+    -------
+    ndarray, shape (n_samples, n)
+    """
+    n = _n_vars(problem_or_n)
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 0:
+        raise ProblemError(f"n_samples must be a non-negative integer; got {n_samples!r}")
+    if n_samples == 0:
+        return np.empty((0, n))
+    cand = latin_hypercube(n, max(int(n_candidates), int(n_samples)), seed=seed)
+    chosen = [np.asarray(p, dtype=float) for p in include]
+    out = []
+    for _ in range(int(n_samples)):
+        if chosen:
+            d = np.min(np.linalg.norm(cand[:, None, :] - np.array(chosen)[None], axis=2), axis=1)
+        else:  # nothing to keep away from: the candidate nearest the centre starts
+            d = -np.linalg.norm(cand - 0.5, axis=1)
+        k = int(np.argmax(d))
+        out.append(cand[k])
+        chosen.append(cand[k])
+        cand = np.delete(cand, k, axis=0)
+    return np.array(out)
 
 
 def design_points(problem: Problem, unit: np.ndarray) -> list[dict[str, float]]:
