@@ -131,6 +131,15 @@ class FitSpec:
     eq_weight : float
         Weight of the equation error (derivative fit) beside the simulation error in the
         refinement; keeps the model tied to the derivative data where windows are blind.
+    notch_harmonics : sequence of int
+        Rotor harmonics (multiples of the run's mean rotor speed, e.g. ``(3,)`` for 3P) removed
+        from the states by a zero-phase band-stop (``notch_width``: relative half-width) before
+        differentiating. The blade-passing forcing is not among the DFSM's inputs; left in, the
+        equation-error fit explains the 3P tower response by moving the tower mode onto 3P
+        (measured on the IEA-15 OpenFAST runs: fitted tower mode 0.36-0.40 Hz, 3P 0.38 Hz, the
+        tower-base moment's structural peak 0.53-0.55 Hz). Empty (default): no notch.
+    notch_width : float
+        Relative half-width of each notch band (``f (1 -+ notch_width)``).
     schedule_tau : float
         Low-pass time constant of the scheduling wind in simulation [s].
     min_duration : float
@@ -159,6 +168,8 @@ class FitSpec:
     eq_weight: float = 0.05
     schedule_tau: float = 30.0
     min_duration: float = 60.0
+    notch_harmonics: Sequence[int] = ()
+    notch_width: float = 0.12
 
     def __post_init__(self) -> None:
         if self.emphasis is not None:
@@ -189,7 +200,7 @@ class FitSpec:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        for k in ("states", "inputs", "outputs", "first_order"):
+        for k in ("states", "inputs", "outputs", "first_order", "notch_harmonics"):
             d[k] = None if d[k] is None else list(d[k])
         d["input_lags"] = {k: list(v) for k, v in self.input_lags.items()}
         if self.row_regressors is not None:
@@ -275,6 +286,8 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     pos = ts.stack(structure.states)
     if spec.smooth_hz:
         pos = zero_phase_lowpass(pos, dt, spec.smooth_hz)
+    if spec.notch_harmonics:
+        pos = _notch_rotor_harmonics(pos, ts, dt, spec)
     d1, d2 = spline_derivatives(t, pos, order=2)
     so = [structure.states.index(s) for s in structure.second_order]
     U = ts.stack(structure.inputs)
@@ -292,6 +305,23 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     ctrl = ts.meta.get("controller")
     return RunData(t[keep], X[:, keep], Xdot[:, keep], U[:, keep], Y[:, keep], ts.source,
                    mean_wind, ts.meta.get("sha256"), None if ctrl is None else str(ctrl))
+
+
+def _notch_rotor_harmonics(pos: np.ndarray, ts: TimeSeries, dt: float, spec: FitSpec) -> np.ndarray:
+    """Zero-phase band-stops at multiples of the run's mean rotor speed (after the transient)."""
+    name = "rot_speed" if "rot_speed" in ts else "gen_speed" if "gen_speed" in ts else None
+    if name is None:
+        raise DataError(f"{ts.source}: FitSpec.notch_harmonics needs rot_speed or gen_speed")
+    keep = ts.time >= ts.time[0] + spec.transient
+    f_rot = float(np.mean(ts[name][keep])) / (2 * np.pi)
+    nyq = 0.5 / dt
+    for h in spec.notch_harmonics:
+        lo, hi = h * f_rot * (1 - spec.notch_width), h * f_rot * (1 + spec.notch_width)
+        if not 0 < lo < hi < nyq:
+            continue
+        sos = butter(2, [lo / nyq, hi / nyq], btype="bandstop", output="sos")
+        pos = sosfiltfilt(sos, pos, axis=-1)
+    return pos
 
 
 # --------------------------------------------------------------------------- per-bin math

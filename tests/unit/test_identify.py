@@ -328,3 +328,34 @@ def test_smoothing_the_inputs_with_the_states_keeps_the_relation(known):
             np.abs(np.hstack([model.A[i][rows], model.B[i][rows]]) - np.hstack([sysm.A[i][rows], sysm.B[i][rows]])).max()
             / np.abs(np.hstack([sysm.A[i][rows], sysm.B[i][rows]])).max() for i in range(len(WINDS)))
     assert err[True] < 0.5 * err[False], err
+
+
+def test_runs_of_several_controllers_fit_together_with_a_per_controller_split(known):
+    sysm, runs = known
+    labelled = []
+    for i, ts in enumerate(runs):
+        ts = ts.with_signals({})  # a copy: the fixture's runs stay unlabelled
+        ts.meta["controller"] = "A" if i % 2 == 0 else "B"
+        labelled.append(ts)
+    model = fit_dfsm(labelled, exact_spec())
+    split = model.report["controllers"]
+    assert set(split) == {"A", "B"}
+    assert split["A"]["n_runs"] == split["B"]["n_runs"] == 3
+    assert split["A"]["winds"] == pytest.approx(list(WINDS), abs=0.3)
+    # noise-free data of one true system: each controller's runs are fitted (near) exactly
+    assert split["A"]["nrmse_xdot"] < 1e-3 and split["B"]["nrmse_xdot"] < 1e-3
+    for b in model.report["bins"]:
+        assert {k: v["n_runs"] for k, v in b["controllers"].items()} == {"A": 1, "B": 1}
+    assert [t["controller"] for t in model.meta["training"]] == [t.meta["controller"] for t in labelled]
+    # unlabelled runs are one group
+    assert set(fit_dfsm(runs, exact_spec()).report["controllers"]) == {"(unlabelled)"}
+
+
+def test_state_range_of_the_training_data_is_kept(known):
+    _, runs = known
+    model = fit_dfsm(runs, exact_spec())
+    lo, hi = model.meta["state_range"]["ptfm_pitch"]
+    k = runs[0].time >= runs[0].time[0] + 100.0
+    x = runs[0]["ptfm_pitch"][k]
+    tol = 0.02 * float(np.ptp(x))  # the fit resamples the 0.01 s runs to 0.05 s
+    assert lo <= float(np.min(x)) + tol and hi >= float(np.max(x)) - tol and lo < hi

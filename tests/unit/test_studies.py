@@ -5,16 +5,19 @@ import copy
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dfsm_core.optimize import OptimizeResult
 from dfsm_core.optimize.evaluators import EvaluatorError, default_discon_path
 from dfsm_core.studies import (
+    DEFAULT_DESIGN_POINTS,
     StudySpec,
     StudySpecError,
     build_study,
     load_study,
     run_study,
+    training_design,
 )
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -78,6 +81,8 @@ def spec_with(**changes):
      r"^hf\.plant: plant parameters apply to the reference plant only"),
     ({"dfsm": {"model": "missing.dfsm.npz"}}, r"^dfsm\.model: file .* not found"),
     ({"dfsm": {"build": {"fit": {"margins": 1}}}}, r"^dfsm\.build\.fit\.margins: unknown field"),
+    ({"dfsm": {"build": {"design_points": -1}}}, r"^dfsm\.build\.design_points: must be >= 0"),
+    ({"dfsm": {"build": {"design_points": 1.5}}}, r"^dfsm\.build\.design_points: must be an integer"),
     ({"variables__1": {"name": "column_spacing", "lower": 40, "upper": 60, "x0": 50}},
      r"^variables\[1\]\.name: plant variable 'column_spacing' needs fidelity 'high'"),
 ])
@@ -217,3 +222,19 @@ def test_staged_multifidelity_counts_distinct_points_and_keeps_the_best():
                                     solver=lambda s, f: solve_subproblem_batched(s, f, rounds=2))
     assert math.isfinite(res2.objective) and res2.n_hf <= 3
     assert res2.objective <= high(problem.x0)["f"]
+
+
+def test_training_design_is_x_init_plus_space_filling_points():
+    spec = StudySpec.from_dict(spec_with(dfsm={"build": {"design_points": 4}}))
+    pts = training_design(spec, spec.dfsm.build)
+    assert pts[0] == {"omega_pc": 0.18, "Fl_Kp": -4.9} and len(pts) == 5
+    assert pts == training_design(spec, spec.dfsm.build)  # deterministic
+    problem = spec.problem()
+    u = np.array([problem.to_unit(p) for p in pts])  # inside the bounds (to_unit checks)
+    d = np.linalg.norm(u[:, None] - u[None], axis=2)[np.triu_indices(5, 1)]
+    # spread: 5 points in the unit square, closest pair at least 0.35 apart (a 3x3 grid has 0.5)
+    assert d.min() > 0.35, d
+    # default size; an update (ccd) trains at its point only
+    default = StudySpec.from_dict(spec_with())
+    assert len(training_design(default, default.dfsm.build)) == 1 + DEFAULT_DESIGN_POINTS
+    assert len(training_design(default, default.dfsm.build, update=True)) == 1
