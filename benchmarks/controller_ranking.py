@@ -87,19 +87,20 @@ def evaluate(model, runs_by_design: dict[str, list], data, models: dict | None =
             if not entry["failed"]:
                 s = entry["signals"]
                 row.update(del_sim=entry["del_sim"], del_ref=entry["del_ref"], del_err=entry["del_rel_err"],
-                           pitch_rms=s["pitch"]["rms"],
+                           pitch_rms=s["pitch"]["rms"], tower_peak_sim=entry["tower_peak_hz_sim"],
+                           tower_peak_ref=entry["tower_peak_hz_ref"],
                            twr_peak_sim=s["twr_bs_my"]["psd_peaks_hz_sim"][:3],
                            twr_peak_ref=s["twr_bs_my"]["psd_peaks_hz_ref"][:3])
             rows.append(row)
     print(f"\n{'design':<8}{'wind':>5}{'DEL OF [MN-m]':>15}{'DEL DFSM':>10}{'err':>8}{'pitch rms':>10}"
-          f"  tower PSD peaks OF / DFSM [Hz]")
+          f"  tower-band peak OF / DFSM [Hz]")
     for r in rows:
         if r["failed"]:
             print(f"{r['design']:<8}{r['wind']:>5}  FAILED: {r['reason']}")
             continue
         print(f"{r['design']:<8}{r['wind']:>5}{r['del_ref'] / 1e6:15.2f}{r['del_sim'] / 1e6:10.2f}{r['del_err']:+8.1%}"
-              f"{r['pitch_rms']:10.2f}  {' '.join(f'{v:.3f}' for v in r['twr_peak_ref'])} / "
-              f"{' '.join(f'{v:.3f}' for v in r['twr_peak_sim'])}" + ("  SILENT DIVERGENCE" if r["silent"] else ""))
+              f"{r['pitch_rms']:10.2f}  {r['tower_peak_ref']:.3f} / {r['tower_peak_sim']:.3f}"
+              + ("  SILENT DIVERGENCE" if r["silent"] else ""))
     res: dict = {}
     for w in WINDS:
         ok = [r for r in rows if r["wind"] == w and not r["failed"]]
@@ -115,16 +116,12 @@ def evaluate(model, runs_by_design: dict[str, list], data, models: dict | None =
     nom = [r for r in rows if r["design"] == "00" and not r["failed"]]
     res["pitch_rms_nominal"] = float(np.sqrt(np.mean([r["pitch_rms"] ** 2 for r in nom]))) if nom else None
     res["del_err_nominal"] = float(np.mean([abs(r["del_err"]) for r in nom])) if nom else None
-    # tower mode: the PSD peak nearest OpenFAST's tower peak (0.3-0.6 Hz) on the nominal runs
-    peaks = []
-    for r in rows:
-        if r["failed"]:
-            continue
-        ref = [p for p in r["twr_peak_ref"] if 0.3 <= p <= 0.6]
-        sim = [p for p in r["twr_peak_sim"] if 0.25 <= p <= 0.7]
-        if ref:
-            peaks.append(min((abs(p - ref[0]) / ref[0] for p in sim), default=1.0))
-    res["tower_peak_err"] = float(np.mean(peaks)) if peaks else None
+    # tower band: the largest tower-base PSD peak in 0.25-0.8 Hz (dfsm_core.validate.compare_runs)
+    ok = [r for r in rows if not r["failed"]]
+    res["tower_peak_err"] = float(np.mean([abs(r["tower_peak_sim"] / r["tower_peak_ref"] - 1) for r in ok])) if ok else None
+    res["tower_peak_within_5pct"] = sum(abs(r["tower_peak_sim"] / r["tower_peak_ref"] - 1) <= 0.05 for r in ok)
+    res["tower_peaks_hz"] = [[r["design"], r["wind"], round(r["tower_peak_sim"], 3), round(r["tower_peak_ref"], 3)]
+                             for r in ok]
     res["failure_reasons"] = [f"c{r['design']} U{r['wind']}: {r['reason']}" for r in rows if r["failed"]]
     return res
 
@@ -164,7 +161,7 @@ def main(argv=None) -> dict:
         result[label] = r
     top = result.get("all_controllers") or result.get("nominal_only")
     out = {k: top[k] for k in ("rho_14", "rho_16", "del_err_14", "del_err_16", "failed", "silent_divergence",
-                               "pitch_rms_nominal", "del_err_nominal", "tower_peak_err")}
+                               "pitch_rms_nominal", "del_err_nominal", "tower_peak_err", "tower_peak_within_5pct")}
     out["fit"] = {"training": "all_controllers" if "all_controllers" in result else "nominal_only", **fit}
     out["judge"] = args.judge
     out.update({k: v for k, v in result.items()})

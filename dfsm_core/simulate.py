@@ -426,8 +426,10 @@ _USER_UNITS = {
 }
 
 #: A state may leave its training range [lo, hi] by this many times its width before the
-#: run counts as diverged (far beyond what a change of controller does to a platform).
-STATE_RANGE_FACTOR = 4.0
+#: run counts as diverged (far beyond what a change of controller does to a platform; 4 was
+#: too tight: the steady state a generated load case starts from, at its first gust, put the
+#: IEA-15 DFSM's surge 4.1 widths above its training range at t = 0).
+STATE_RANGE_FACTOR = 10.0
 
 
 def _band(plant, controller, limits) -> list[tuple[str, float, float, str]]:

@@ -32,13 +32,18 @@ COMPARED = {
 }
 
 
+#: Frequency band [Hz] of the tower-base moment's spectral peak reported by :func:`compare_runs`.
+TOWER_BAND_HZ = (0.25, 0.8)
+
+
 def compare_runs(sim: TimeSeries, ref: TimeSeries, *, t_start: float = 100.0, m: float = 4.0) -> dict:
     """Compare a simulated run with a reference run on their common signals.
 
     Returns a dict with, per signal of :data:`COMPARED` present in both: ``mse``, ``rms``
     (reporting units), ``mean_err`` and ``range_err`` (fractions of the reference),
     ``std_ratio`` (sim/ref), ``psd_peaks_hz`` of both; and ``del_rel_err`` of the
-    tower-base moment (Wöhler exponent ``m``).
+    tower-base moment (Wöhler exponent ``m``), and ``tower_peak_hz_sim``/``_ref`` with
+    ``tower_peak_rel_err``: the largest peak of its PSD in :data:`TOWER_BAND_HZ`.
     """
     a, b = sim.trim(t_start), ref.trim(t_start)
     n = min(a.n_t, b.n_t)
@@ -66,6 +71,16 @@ def compare_runs(sim: TimeSeries, ref: TimeSeries, *, t_start: float = 100.0, m:
             "psd_peaks_hz_ref": [float(v) for v in psd_peaks(fr, pr, 3, fmax=1.0)],
         }
     if "twr_bs_my" in a and "twr_bs_my" in b:
+        # the tower band's spectral peak (3P and the tower fore-aft mode lie in 0.25-0.8 Hz for
+        # the IEA-15), at a finer resolution than the Welch default (half-length segments)
+        seg = 1 << int(np.log2(max(n // 2, 8)))
+        peaks = {}
+        for key, x in (("sim", a["twr_bs_my"][:n]), ("ref", b["twr_bs_my"][:n])):
+            f, p = psd(x, dt, nperseg=seg)
+            pk = psd_peaks(f, p, 1, fmin=TOWER_BAND_HZ[0], fmax=TOWER_BAND_HZ[1])
+            peaks[key] = float(pk[0]) if pk.size else float("nan")
+        out["tower_peak_hz_sim"], out["tower_peak_hz_ref"] = peaks["sim"], peaks["ref"]
+        out["tower_peak_rel_err"] = (peaks["sim"] - peaks["ref"]) / peaks["ref"]
         d_sim = float(damage_equivalent_load(a["twr_bs_my"][:n], dt=dt, m=m))
         d_ref = float(damage_equivalent_load(b["twr_bs_my"][:n], dt=dt, m=m))
         out["del_sim"], out["del_ref"] = d_sim, d_ref
@@ -95,6 +110,9 @@ class ValidationReport:
         dels = [abs(r["del_rel_err"]) for r in ok if "del_rel_err" in r]
         if dels:
             s["del_rel_err"] = float(np.mean(dels))
+        tp = [abs(r["tower_peak_rel_err"]) for r in ok if np.isfinite(r.get("tower_peak_rel_err", np.nan))]
+        if tp:
+            s["tower_peak_rel_err"] = float(np.mean(tp))
         return s
 
 

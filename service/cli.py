@@ -199,16 +199,17 @@ def validate(
         return
     table = Table(title=f"closed-loop validation of {model_path.name} with {controller}")
     for col in ("run", "failed", "pitch rms [deg]", "gen speed rms [rpm]", "power std ratio",
-                "ptfm pitch std ratio", "DEL err"):
+                "ptfm pitch std ratio", "DEL err", "tower PSD peak [Hz] DFSM / HF"):
         table.add_column(col, justify="right")
     for r in report.runs:
         if r["failed"]:
-            table.add_row(Path(r["source"]).name, f"yes: {r['reason']}", "", "", "", "", "")
+            table.add_row(Path(r["source"]).name, f"yes: {r['reason']}", "", "", "", "", "", "")
             continue
         s = r["signals"]
         table.add_row(Path(r["source"]).name, "no", f"{s['pitch']['rms']:.2f}", f"{s['gen_speed']['rms']:.2f}",
                       f"{s['gen_power']['std_ratio']:.2f}", f"{s['ptfm_pitch']['std_ratio']:.2f}",
-                      f"{r['del_rel_err']:+.1%}")
+                      f"{r['del_rel_err']:+.1%}",
+                      f"{r.get('tower_peak_hz_sim', float('nan')):.3f} / {r.get('tower_peak_hz_ref', float('nan')):.3f}")
     out.print(table)
     out.print(json.dumps(result["summary"]))
 

@@ -179,8 +179,10 @@ def test_tiny_multifidelity_study_runs_end_to_end(template):
     kinds = [e for e, _ in events]
     assert kinds[0] == "dfsm_built" and kinds[-1] == "done" and "evaluation" in kinds
     stats = events[-1][1]["stats"]
-    # the DFSM training runs at x0 are the HF evaluation of x0: counted once
-    assert stats["high"]["simulated"] == res.n_hf
+    # the DFSM training runs at x0 are the HF evaluation of x0 (counted once); the training
+    # design's other points are HF runs too (a later request of one is a cache hit)
+    assert res.n_hf <= stats["high"]["simulated"] <= res.n_hf + DEFAULT_DESIGN_POINTS
+    assert stats["high"]["simulated"] > res.n_hf or DEFAULT_DESIGN_POINTS == 0
     assert res.feasible and res.fun <= 1.0 + 1e-12  # never worse than x0 (scaled objective 1 there)
 
 
