@@ -383,8 +383,12 @@ class LoadCaseSpec:
 
 
 #: Controller points of a study's DFSM training design besides ``dfsm.build.at`` (the
-#: spec's ``dfsm.build.design_points``), see :func:`training_design`.
-DEFAULT_DESIGN_POINTS = 4
+#: spec's ``dfsm.build.design_points``), see :func:`training_design`. Measured on the real
+#: OpenFAST runs of the seven ROSCO-toolbox design points (seed 1, 14 and 16 m/s; fit on the
+#: nominal runs plus those of k other design points, all seven replayed with the real ROSCO):
+#: mean |tower-base DEL error| 50 % / 67 % with k = 0 (2 runs diverged), 26 % / 44 % with
+#: k = 2, 27 % / 47 % with k = 4: two points buy the gain, more buy nothing here.
+DEFAULT_DESIGN_POINTS = 2
 
 
 @dataclass(frozen=True)

@@ -806,7 +806,9 @@ def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
     rel = _store_model(ctx, model)
     return {"artifact": rel, "fingerprint": model.fingerprint(), "fit_s": fit_s, "rows": ids,
             "margin": info.get("margin"), "max_real_eig_grid": float(info.get("max_real_eig_grid", math.nan)),
-            "winds": [float(w) for w in model.winds]}
+            "winds": [float(w) for w in model.winds],
+            # the training design: its points and the fit split by them (x_init, design_1, ...)
+            "points": info.get("points"), "controllers": model.report.get("controllers")}
 
 
 def _store_model(ctx: Context, model) -> str:

@@ -29,7 +29,9 @@ TINY = {
     "objectives": ["del_t"],
     "constraints": [{"name": "overspeed_ratio", "upper": 1.25}],
     "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 120, "transient": 30},
-    "dfsm": {"build": {"fit": {"transient": 30, "min_duration": 30}}},
+    # design_points 0: the DFSM is trained at x0 only, so the study's HF rows are the
+    # optimizer's points (counted below); the training design has its own test
+    "dfsm": {"build": {"fit": {"transient": 30, "min_duration": 30}, "design_points": 0}},
     "optimizer": {"trust_region": {"max_iter": 2, "lf_maxiter": 4, "lf_fd_scheme": "forward"}},
 }
 TERMINAL = ("done", "failed", "cancelled")
@@ -365,3 +367,36 @@ def test_a_failing_initial_point_fails_the_study_with_a_reason(client, make_team
     assert (r.status_code, r.json()) == (404, {"detail": f"Study failed: it has no optimum ({body['error']})"})
     assert client.get(f"/v1/evaluations/{ev['id']}/timeseries", headers=h).json() == {
         "detail": "Time series not found"}
+
+
+def test_training_design_rows_are_the_design_points_and_the_optimum_is_the_library_one(client, make_team):
+    """dfsm.build.design_points 2: HF rows at x0 and two space-filling points train the DFSM
+    (one labelled group each in the fit), then the optimizer; same optimum as the library."""
+    import warnings
+
+    from dfsm_core.optimize import OptimizeWarning
+    from dfsm_core.studies import StudySpec, run_study, training_design
+
+    spec = copy.deepcopy(TINY)
+    spec["dfsm"]["build"]["design_points"] = 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", OptimizeWarning)
+        ref = run_study(StudySpec.from_dict(copy.deepcopy(spec)))
+    parsed = StudySpec.from_dict(copy.deepcopy(spec))
+    design = training_design(parsed, parsed.dfsm.build)
+    assert len(design) == 3 and design[0] == {"omega_pc": 0.18, "zeta_pc": 2.2}
+    h = make_team("design").headers
+    r = client.post("/v1/studies", json={"spec": spec}, headers=h)
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    body = poll(client, h, sid)
+    assert body["status"] == "done", body
+    opt = client.get(f"/v1/studies/{sid}/optimum", headers=h).json()
+    assert_same_optimum(opt, ref)
+    evs = client.get(f"/v1/studies/{sid}/evaluations", headers=h).json()["data"]
+    points = [e["design_point"] for e in evs]
+    for p in design:  # every training point has its row (the first ones, in order)
+        assert any(all(abs(q[k] - v) < 1e-12 for k, v in p.items()) for q in points), p
+    assert len(evs) >= 3
+    model = client.get(f"/v1/models/{body['model_id']}", headers=h).json()
+    assert set(model["fit_report"]["controllers"]) == {"x_init", "design_1", "design_2"}
