@@ -140,6 +140,18 @@ class FitSpec:
         tower-base moment's structural peak 0.53-0.55 Hz). Empty (default): no notch.
     notch_width : float
         Relative half-width of each notch band (``f (1 -+ notch_width)``).
+    thrust_path : bool
+        The wind and the blade pitch act on the platform's and tower's accelerations only
+        through the rotor thrust: the thrust (``rot_thrust``, OpenFAST RotThrust, needed in
+        every run) is fitted first on the wind, pitch, generator speed and the rates (the
+        hub's motion), then each second-order row on the states, that thrust, the wave
+        input and its lags; the composition is the row. A structural prior like the torque
+        balance of the generator-speed row: on closed-loop data the free regression splits
+        the rotor's force between correlated wind, pitch and states. Off by default: measured
+        (``benchmarks.controller_ranking --judge loo``, seed-1 OpenFAST runs of seven
+        controllers, each DOE controller replayed by a model fitted without it) mean |DEL
+        error| 30 % / 35 % at 14 / 16 m/s against 30 % / 66 % without, but the DEL rank
+        correlation at 14 m/s 0.03 against 0.71: not a better ranking.
     schedule_tau : float
         Low-pass time constant of the scheduling wind in simulation [s].
     min_duration : float
@@ -170,6 +182,7 @@ class FitSpec:
     min_duration: float = 60.0
     notch_harmonics: Sequence[int] = ()
     notch_width: float = 0.12
+    thrust_path: bool = False
 
     def __post_init__(self) -> None:
         if self.emphasis is not None:
@@ -243,11 +256,13 @@ class RunData:
     mean_wind: float
     sha256: str | None = None
     controller: str | None = None  # label of the controller the run was made with (meta["controller"])
+    thrust: np.ndarray | None = None  # rotor thrust [N] (FitSpec.thrust_path)
 
     def decimate(self, k: int) -> "RunData":
         s = slice(None, None, k)
         return RunData(self.t[s], self.X[:, s], self.Xdot[:, s], self.U[:, s], self.Y[:, s], self.source,
-                       self.mean_wind, self.sha256, self.controller)
+                       self.mean_wind, self.sha256, self.controller,
+                       None if self.thrust is None else self.thrust[s])
 
 
 def _lag_filter(u: np.ndarray, dt: float, tau: float) -> np.ndarray:
@@ -269,7 +284,8 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     Derivatives are taken on the whole (resampled, optionally smoothed) record by cubic
     splines, then the first ``spec.transient`` seconds are dropped.
     """
-    needed = list(dict.fromkeys([*structure.states, *structure.inputs, *structure.outputs]))
+    needed = list(dict.fromkeys([*structure.states, *structure.inputs, *structure.outputs,
+                                 *(["rot_thrust"] if spec.thrust_path else [])]))
     if "wind_rotor_free" in needed and "wind_rotor_free" not in ts:
         ts = ts.with_signals({"wind_rotor_free": free_rotor_wind(ts)})
     ts = ts.select(needed)  # raises DataError naming the file and channel
@@ -303,8 +319,9 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     nominal = ts.meta.get("nominal_wind")
     mean_wind = float(nominal) if nominal is not None else float(np.mean(U[0, keep]))
     ctrl = ts.meta.get("controller")
+    thrust = ts["rot_thrust"][keep] if spec.thrust_path else None
     return RunData(t[keep], X[:, keep], Xdot[:, keep], U[:, keep], Y[:, keep], ts.source,
-                   mean_wind, ts.meta.get("sha256"), None if ctrl is None else str(ctrl))
+                   mean_wind, ts.meta.get("sha256"), None if ctrl is None else str(ctrl), thrust)
 
 
 def _notch_rotor_harmonics(pos: np.ndarray, ts: TimeSeries, dt: float, spec: FitSpec) -> np.ndarray:
@@ -328,9 +345,11 @@ def _notch_rotor_harmonics(pos: np.ndarray, ts: TimeSeries, dt: float, spec: Fit
 class _BinProblem:
     """Scaled regression data and structure of one bin."""
 
-    def __init__(self, runs: list[RunData], st: ModelStructure, emphasis: Sequence[float] | None = None):
+    def __init__(self, runs: list[RunData], st: ModelStructure, emphasis: Sequence[float] | None = None,
+                 thrust_path: bool = False):
         self.st = st
         self.runs = runs
+        self.thrust_path = thrust_path and all(r.thrust is not None for r in runs)
         self.rows = st.unknown_rows
         X = np.hstack([r.X for r in runs])
         U = np.hstack([r.U for r in runs])
@@ -407,9 +426,46 @@ class _BinProblem:
                 sol = np.linalg.solve(G, Ps[cols] @ Ts[i] / N + lam * ref[i, cols])
             out[i, cols] = sol
         result = self.from_scaled(out)
+        if prior is None and self.thrust_path:
+            result = self._thrust_rows(result)
         if prior is None:
             self._ls = result
         return result
+
+    def _thrust_rows(self, Theta: np.ndarray) -> np.ndarray:
+        """Second-order rows through the rotor thrust (:attr:`FitSpec.thrust_path`), physical units."""
+        st = self.st
+        names = st.regressor_names
+        n_s = len(st.states)
+        w_in = st.inputs[0]
+        t_cols = [names.index(n) for n in (w_in, "pitch", "gen_speed", *(f"d_{s}" for s in st.second_order), "1")
+                  if n in names]
+        T = np.hstack([r.thrust for r in self.runs])
+        P = self.Phi[t_cols]
+        sc = P.std(axis=1)
+        sc[sc == 0] = 1.0
+        th, *_ = np.linalg.lstsq((P / sc[:, None]).T, T, rcond=None)
+        theta_T = np.zeros(len(names))
+        theta_T[t_cols] = th / sc                          # T ~ theta_T @ Phi
+        T_hat = theta_T @ self.Phi
+        wave_cols = [j for j, n in enumerate(names) if n == "wave" or n.startswith("lag_wave")]
+        x_cols = list(range(st.n_x))
+        out = Theta.copy()
+        for i, r in enumerate(self.rows):
+            if r < n_s:  # first-order rows (generator speed) keep their own regression
+                continue
+            cols = sorted(set(x_cols) | set(wave_cols))
+            R = np.vstack([self.Phi[cols], T_hat[None], np.ones((1, T_hat.size))])
+            rs = R.std(axis=1)
+            rs[rs == 0] = 1.0
+            coef, *_ = np.linalg.lstsq((R / rs[:, None]).T, self.T[i], rcond=None)
+            coef = coef / rs
+            row = np.zeros(len(names))
+            row[cols] = coef[:len(cols)]
+            row += coef[len(cols)] * theta_T
+            row[-1] += coef[-1]
+            out[i] = row * self.mask[i]
+        return out
 
     def assemble(self, Theta):
         """Full ``A, B, c`` (batched over leading axes of Theta)."""
@@ -881,7 +937,7 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
     results: dict[int, dict] = {}
     s_points = [0.25, 0.5, 0.75]
     for i, nb in _walk_order(len(keys), start):
-        bp = _BinProblem(groups[keys[i]], st, spec.emphasis)
+        bp = _BinProblem(groups[keys[i]], st, spec.emphasis, spec.thrust_path)
         warm = pri = None
         if prior is not None:
             pm = prior.matrices(winds[i])
