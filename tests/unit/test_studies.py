@@ -81,8 +81,8 @@ def spec_with(**changes):
      r"^hf\.plant: plant parameters apply to the reference plant only"),
     ({"dfsm": {"model": "missing.dfsm.npz"}}, r"^dfsm\.model: file .* not found"),
     ({"dfsm": {"build": {"fit": {"margins": 1}}}}, r"^dfsm\.build\.fit\.margins: unknown field"),
-    ({"dfsm": {"build": {"design_points": -1}}}, r"^dfsm\.build\.design_points: must be >= 0"),
-    ({"dfsm": {"build": {"design_points": 1.5}}}, r"^dfsm\.build\.design_points: must be an integer"),
+    ({"dfsm": {"build": {"design_points": -1}}}, r"^dfsm\.build\.design_points: Input should be greater than or equal to 0"),
+    ({"dfsm": {"build": {"design_points": 1.5}}}, r"^dfsm\.build\.design_points: Input should be a valid integer"),
     ({"variables__1": {"name": "column_spacing", "lower": 40, "upper": 60, "x0": 50}},
      r"^variables\[1\]\.name: plant variable 'column_spacing' needs fidelity 'high'"),
 ])
