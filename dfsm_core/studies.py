@@ -354,6 +354,7 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float] | Seq
     if ev is not evaluator:
         evaluator.training.append({k: v for k, v in info.items() if k != "result"})
     _emit(progress, "dfsm_built", **{k: v for k, v in info.items() if k != "result"})
+    info["runs"] = runs  # the training set (not in the progress event), for a refit (refit_from_hf)
     return model, info
 
 
@@ -377,6 +378,11 @@ def _build_point(spec: StudySpec, build: DFSMBuildSpec) -> dict[str, float]:
 
 def build_study(spec: StudySpec, progress: Progress | None = None, *,
                 cache: EvaluationCache | None = None) -> BuiltStudy:
+    return _build(spec, progress, cache)[0]
+
+
+def _build(spec: StudySpec, progress: Progress | None, cache: EvaluationCache | None
+           ) -> tuple[BuiltStudy, list]:
     """``spec -> (Problem, evaluator, x0)``.
 
     For fidelity ``low`` and ``multi`` the evaluator carries the DFSM: loaded from
@@ -396,6 +402,7 @@ def build_study(spec: StudySpec, progress: Progress | None = None, *,
         spec = StudySpec.from_dict(spec)
     problem = spec.problem()
     ev = _evaluator(spec, _nominal_plant(spec), cache)
+    runs: list = []
     if spec.fidelity in ("low", "multi"):
         if spec.dfsm.model is not None:
             try:
@@ -407,10 +414,87 @@ def build_study(spec: StudySpec, progress: Progress | None = None, *,
             build = spec.dfsm.build or DFSMBuildSpec()
             lcs = build.load_cases(spec.load_cases)
             same = lcs.key() == ev.load_cases.key()
-            model, _ = fit_dfsm_at(ev, training_design(spec, build), load_cases=None if same else lcs,
-                                   fit=build.fit, progress=progress)
+            model, info = fit_dfsm_at(ev, training_design(spec, build), load_cases=None if same else lcs,
+                                      fit=build.fit, progress=progress)
+            runs = info["runs"]
         ev = ev.replace(model=model, keep_counts=True)
-    return BuiltStudy(problem, ev, dict(spec.x0))
+    return BuiltStudy(problem, ev, dict(spec.x0)), runs
+
+
+class _RefitOnHF:
+    """Evaluator wrapper of ``dfsm.build.refit_from_hf``: after each HF batch the batch's runs
+    join the DFSM's training set and the DFSM is refitted
+    (:func:`~dfsm_core.identify.update_dfsm`, ridge pull towards the current model).
+
+    The new model is only *pending* until :meth:`apply` is called between a reply and the next
+    request of the trust region, which declares the change
+    (``TrustRegion.set_lf_version``: the LF values are dropped and the correction recomputed
+    at the centre, so no ratio compares two models). A trust region without that hook keeps
+    the first model (a warning says so): refitting under it would compare models.
+    """
+
+    def __init__(self, inner: ControllerEvaluator, runs: list, build: DFSMBuildSpec, progress: Progress | None):
+        self.inner = inner
+        self.runs = list(runs)
+        self.build = build
+        self.progress = progress
+        self.version = 0
+        self.refits: list[dict] = []
+        self._pending = None
+        self._warned = False
+
+    def __getattr__(self, name):  # everything else is the evaluator's (cache, key, n_simulated, ...)
+        return getattr(self.inner, name)
+
+    def evaluate(self, points, fidelity):
+        if fidelity != "high":
+            return self.inner.evaluate(points, fidelity)
+        out, new = [], []
+        for p in points:
+            if self.inner.cache.get(self.inner.key(p, "high")) is not None:  # paid before: no new runs
+                out.extend(self.inner.evaluate([p], "high"))
+                continue
+            r, rs = self.inner.simulate_runs(p, "high")
+            out.append(r)
+            if not r.failed:
+                for ts in rs:
+                    ts.meta["controller"] = f"hf_{len(self.refits) + 1}"
+                new.extend(rs)
+        if new:
+            fit = dict(self.build.fit)
+            fit.setdefault("transient", min(c.transient for c in self.inner.load_cases))
+            t0 = time.perf_counter()
+            try:
+                model = update_dfsm(self.inner.model, self.runs + new, FitSpec.from_dict(fit),
+                                    prior_weight=self.build.prior_weight if hasattr(self.build, "prior_weight")
+                                    else 1e-2)
+            except DFSMError as exc:  # keep the current model; the study goes on
+                self.refits.append({"runs": len(self.runs) + len(new), "error": str(exc)})
+            else:
+                self.runs.extend(new)
+                self._pending = model
+                self.refits.append({"runs": len(self.runs), "fit_s": time.perf_counter() - t0,
+                                    "fingerprint": model.fingerprint()})
+                _emit(self.progress, "dfsm_refit", runs=len(self.runs), fit_s=self.refits[-1]["fit_s"])
+        return out
+
+    def apply(self, machine) -> bool:
+        """Swap in the pending model and tell the trust region; False when nothing changed."""
+        if self._pending is None:
+            return False
+        hook = getattr(machine, "set_lf_version", None)
+        if hook is None:
+            if not self._warned:
+                import warnings as _w
+                _w.warn("dfsm.build.refit_from_hf: this trust region cannot be told that its LF changed; "
+                        "the study keeps its first DFSM", RuntimeWarning, stacklevel=2)
+                self._warned = True
+            self._pending = None
+            return False
+        self.inner = self.inner.replace(model=self._pending, keep_counts=True)
+        self._pending = None
+        self.version += 1
+        return bool(hook(self.version))
 
 
 class _Reporting:
@@ -430,7 +514,12 @@ class _Reporting:
 
 
 def _solve(spec: StudySpec, problem: Problem, ev: Any, x0: Mapping[str, float], progress: Progress | None,
-           label: str = "") -> OptimizeResult:
+           label: str = "", runs: list | None = None) -> OptimizeResult:
+    build = spec.dfsm.build or DFSMBuildSpec()
+    refit = None
+    if spec.fidelity == "multi" and build.refit_from_hf and runs:
+        refit = _RefitOnHF(ev, runs, build, progress)
+        ev = refit
     rep = _Reporting(ev if not isinstance(ev, _Reporting) else ev.inner, progress, label)
     opt = spec.optimizer
     if spec.fidelity == "low":
@@ -441,6 +530,8 @@ def _solve(spec: StudySpec, problem: Problem, ev: Any, x0: Mapping[str, float], 
     seen: dict[int, int] = {}
 
     def cb(machine, stage):
+        if refit is not None:
+            refit.apply(machine)
         h = machine.history
         if h and seen.get(stage) != len(h):
             seen[stage] = len(h)
@@ -479,9 +570,9 @@ def run_study(spec: StudySpec | Mapping, progress: Progress | None = None, *,
     if not isinstance(spec, StudySpec):
         spec = StudySpec.from_dict(spec)
     t0 = time.perf_counter()
-    problem, ev, x0 = build_study(spec, progress, cache=cache)
+    (problem, ev, x0), runs = _build(spec, progress, cache)
     if spec.kind == "controller":
-        res = _solve(spec, problem, ev, x0, progress)
+        res = _solve(spec, problem, ev, x0, progress, runs=runs)
         _emit(progress, "done", wall_s=time.perf_counter() - t0, stats=ev.stats())
         return res
     return _run_ccd(spec, problem, ev, x0, progress, t0)

@@ -802,6 +802,13 @@ class DFSMBuildSpec(_Spec):
         description="Controller points of the training design besides `at`, spread over the variables' box "
                     "(HF runs at each); default 2 for a build (DEFAULT_DESIGN_POINTS), 0 for a ccd update.")
 
+    refit_from_hf: bool = Field(
+        False, strict=True,
+        description="fidelity multi, in-process runs (dfsm run / run_study): after each HF batch add its runs to "
+                    "the DFSM's training set and refit (ridge pull towards the current model); the trust region "
+                    "recomputes its correction at the centre for the new model. Off by default (not measured "
+                    "to help yet); the service refuses it.")
+
     def n_design_points(self, update: bool = False) -> int:
         """The training design's size besides ``at`` (``None``: the default of a build / an update)."""
         if self.design_points is not None:

@@ -240,3 +240,38 @@ def test_training_design_is_x_init_plus_space_filling_points():
     default = StudySpec.from_dict(spec_with())
     assert len(training_design(default, default.dfsm.build)) == 1 + DEFAULT_DESIGN_POINTS
     assert len(training_design(default, default.dfsm.build, update=True)) == 1
+
+
+@pytest.mark.filterwarnings("ignore::dfsm_core.optimize.problem.OptimizeWarning")
+def test_refit_from_hf_adds_the_batch_runs_and_tells_the_trust_region(template):
+    from dfsm_core.studies import _build, _RefitOnHF
+
+    spec = StudySpec.from_dict(spec_with(dfsm={"build": {"design_points": 0, "refit_from_hf": True,
+                                                         "fit": {"margin": 0.01}}}))
+    (problem, ev, x0), runs = _build(spec, None, None)
+    assert len(runs) == 1 and spec.dfsm.build.refit_from_hf
+    r = _RefitOnHF(ev, runs, spec.dfsm.build, None)
+    before = ev.model.fingerprint()
+    x1 = {"omega_pc": 0.24, "Fl_Kp": -12.0}
+    out = r.evaluate([x0, x1], "high")  # x0: paid for by the training (cached); x1: new runs
+    assert [o.failed for o in out] == [False, False] and len(r.runs) == 2
+    assert r.evaluate([x1], "high")[0].metrics == out[1].metrics and len(r.runs) == 2  # cached: nothing new
+
+    class Machine:
+        versions = []
+
+        def set_lf_version(self, v):
+            self.versions.append(v)
+            return True
+
+    m = Machine()
+    assert r.apply(m) and m.versions == [1] and r.version == 1
+    assert r.inner.model.fingerprint() != before
+    assert r.inner.model.meta["warm_started_from"] == before
+    assert not r.apply(m)  # nothing pending
+    # a trust region without the hook keeps the first model, with a warning
+    r2 = _RefitOnHF(ev, runs, spec.dfsm.build, None)
+    r2.evaluate([{"omega_pc": 0.12, "Fl_Kp": -30.0}], "high")
+    with pytest.warns(RuntimeWarning, match="keeps its first DFSM"):
+        assert not r2.apply(object())
+    assert r2.inner.model.fingerprint() == before
