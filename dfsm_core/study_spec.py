@@ -804,10 +804,10 @@ class DFSMBuildSpec(_Spec):
 
     refit_from_hf: bool = Field(
         False, strict=True,
-        description="fidelity multi, in-process runs (dfsm run / run_study): after each HF batch add its runs to "
+        description="fidelity multi, library runs (dfsm_core.studies.run_study): after each HF batch add its runs to "
                     "the DFSM's training set and refit (ridge pull towards the current model); the trust region "
                     "recomputes its correction at the centre for the new model. Off by default (not measured "
-                    "to help yet); the service refuses it.")
+                    "to help yet); the service and dfsm run refuse it.")
 
     def n_design_points(self, update: bool = False) -> int:
         """The training design's size besides ``at`` (``None``: the default of a build / an update)."""

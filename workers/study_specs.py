@@ -99,8 +99,8 @@ def plan_from_spec(spec: Mapping[str, Any], model_path: str | Path | None = None
     if s.kind not in PLANNED_KINDS:
         raise PlanBuildError(f"kind {s.kind!r} has no plan (only {list(PLANNED_KINDS)}); it runs as one task")
     if s.dfsm.build is not None and getattr(s.dfsm.build, "refit_from_hf", False):
-        raise PlanBuildError("dfsm.build.refit_from_hf: not supported by the service yet (in-process runs only: "
-                             "dfsm run, run_study)")
+        raise PlanBuildError("dfsm.build.refit_from_hf: not supported by the service yet (library runs only: "
+                             "dfsm_core.studies.run_study)")
     needs_fit = training(s) is not None
     build_spec = s
     if needs_fit:
