@@ -12,6 +12,11 @@ speed or power went negative).
 
     python -m benchmarks.controller_ranking [--judge seed3|seed1] [--emphasis F G]
 
+Measured (default FitSpec, seed 3): nominal-only fit, 4 of 14 runs fail (power or speed out of
+the physical band; the issue's two "silent" divergences among them), Spearman rho 0.80 / 0.90
+and mean |DEL error| 12 % / 18 % on the 5 + 5 others; seven-controller fit, no failure, rho
+0.96 / 0.79, mean |DEL error| 12 % / 20 %, nominal pitch RMS error 0.48 deg, DEL 13 %.
+
 ``--judge seed1`` replays the seed-1 (training) runs instead, ``--judge loo`` too but each
 of the six DOE designs with a model fitted without that design's runs (leave one controller
 out): development checks that do not look at seed 3. Last line: one JSON object; top-level figures are those of the
