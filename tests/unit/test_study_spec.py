@@ -60,13 +60,14 @@ def with_(path: str, value, base=BASE) -> dict:
                                   r"\(server setting DFSM_SPEC_MAX_DURATION\)"),
     ("load_cases.dt", 1e-9, r"^load_cases\.dt: 1e-09 s is below the limit of 0\.001 s \(server setting "
                             r"DFSM_SPEC_MIN_DT\)"),
+    ("controller", {"dt": 1e-6}, r"^controller\.dt: 1e-06 s is below the limit of 0\.001 s"),
     ("optimizer", {"method": "COBYQA", "single": {"max_evals": 2 ** 70}},
      r"^optimizer\.single\.max_evals: 1180591620717411303424 is above the limit of 5000 .*DFSM_SPEC_MAX_EVALS"),
     ("optimizer", {"trust_region": {"max_iter": 10 ** 9}}, r"^optimizer\.trust_region\.max_iter: 1000000000 is above"),
-    ("optimizer", {"stages": [{}, {"max_hf": 10 ** 6}]}, r"^optimizer\.stages\[1\]\.max_hf: 1000000 is above the "
+    ("optimizer", {"trust_region": {"max_hf": 10 ** 6}}, r"^optimizer\.trust_region\.max_hf: 1000000 is above the "
                                                          r"limit of 500"),
     ("optimizer", {"max_hf": 2 ** 63}, r"^optimizer\.max_hf: 9223372036854775808 is above the limit of 500"),
-    ("optimizer", {"stages": [{}] * 9}, r"^optimizer\.stages: 9 stages is above the limit of 8"),
+    ("optimizer", {"stages": [{}]}, r"^optimizer\.stages: was removed"),
     ("optimizer", {"subproblem": {"line_points": 10 ** 7}}, r"^optimizer\.subproblem\.line_points: 10000000 is above"),
     ("variables", [{"name": "omega_pc", "lower": 0, "upper": 1}] * 17,
      r"^variables: 17 design variables is above the limit of 16 \(server setting DFSM_SPEC_MAX_VARIABLES\)"),
@@ -225,6 +226,11 @@ def test_fit_options_are_checked_like_post_v1_models():
     assert parse_fit_options({"margin": 0.01}).margin == 0.01
 
 
+def test_name_fits_the_database_column():
+    with pytest.raises(StudySpecError, match=r"^name: must be at most 200 characters; got 5000$"):
+        StudySpec.from_dict({**BASE, "name": "x" * 5000})
+
+
 def test_build_point_must_be_inside_the_bounds():
     with pytest.raises(StudySpecError, match=r"^dfsm\.build\.at\.omega_pc: 0\.5 is outside the bounds \[0\.1, 0\.3\] "
                                              r"\(variable 'omega_pc'\)$"):
@@ -245,7 +251,7 @@ CCD = {**BASE, "kind": "ccd", "objectives": ["del_t", "gen_speed_std"], "ccd": {
     (BASE, "hf.nope"), (BASE, "hf.plant.nope"), (BASE, "controller.nope"), (BASE, "dfsm.nope"),
     (BASE, "dfsm.build.nope"), (BASE, "dfsm.build.fit.nope"), (BASE, "optimizer.nope"),
     (BASE, "optimizer.single.nope"), (BASE, "optimizer.trust_region.nope"), (BASE, "optimizer.subproblem.nope"),
-    ({**BASE, "optimizer": {"stages": [{}]}}, "optimizer.stages.0.nope"), (CCD, "ccd.nope"),
+    (CCD, "ccd.nope"),
     (CCD, "ccd.update.nope"), (CCD, "ccd.update.fit.nope"),
 ])
 def test_unknown_fields_are_refused_everywhere(base, path):
