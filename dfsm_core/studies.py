@@ -73,6 +73,8 @@ from __future__ import annotations
 import time
 from typing import Any, Callable, Mapping, NamedTuple
 
+import numpy as np
+
 from ._validation import DFSMError
 from .dfsm import DFSM
 from .identify import FitSpec, fit_dfsm, update_dfsm
