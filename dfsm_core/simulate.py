@@ -473,7 +473,7 @@ def _band(plant, controller, limits) -> list[tuple[str, float, float, str]]:
                 continue
             w = max(hi - lo, 1e-9)
             band.append((name, lo - STATE_RANGE_FACTOR * w, hi + STATE_RANGE_FACTOR * w,
-                         f"{STATE_RANGE_FACTOR:g} x the width of the training range beyond it"))
+                         f"{STATE_RANGE_FACTOR:g} x the width of the training range beyond it", w))
     return band
 
 
@@ -481,17 +481,23 @@ def check_band(rec: Mapping[str, np.ndarray], time: np.ndarray, band, failed: np
                failed_at: np.ndarray, reasons: list[str]) -> None:
     """Mark members whose recorded signals leave the band failed (in place).
 
-    ``rec`` maps signal -> ``(n, n_t)``; ``band`` lists ``(signal, lower, upper, what)``.
+    ``rec`` maps signal -> ``(n, n_t)``; ``band`` lists ``(signal, lower, upper, what)``, or
+    ``(signal, lower, upper, what, width)`` for a training-range check, whose band is widened
+    to contain ``STATE_RANGE_FACTOR * width`` around the member's first value (divergence is
+    growth: a DFSM's steady start can lie outside a short training range).
     A member already failed keeps its failure unless the band was left earlier. The reason
     is in user units, e.g. ``"generator speed -20.7 rpm below 0 rpm at t = 312 s"``.
     """
     for i in range(failed.size):
         end = time.size if not failed[i] else int(np.searchsorted(time, failed_at[i]))
         first, why = end, None
-        for name, lo, hi, what in band:
+        for name, lo, hi, what, *width in band:
             if name not in rec:
                 continue
             v = rec[name][i, :first]
+            if width and v.size:  # a training-range check: growth, so a start outside the range is allowed
+                lo = min(lo, float(v[0]) - STATE_RANGE_FACTOR * width[0])
+                hi = max(hi, float(v[0]) + STATE_RANGE_FACTOR * width[0])
             bad = np.flatnonzero((v < lo) | (v > hi))
             if not bad.size:
                 continue

@@ -396,7 +396,11 @@ def test_training_design_rows_are_the_design_points_and_the_optimum_is_the_libra
     body = poll(client, h, sid)
     assert body["status"] == "done", body
     opt = client.get(f"/v1/studies/{sid}/optimum", headers=h).json()
-    assert_same_optimum(opt, ref)
+    # the same optimum; the service fits on the stored series (round-trip of the artifacts),
+    # which moves the last bits (measured: 1.8e-8 relative on zeta_pc)
+    for k, v in ref.x.items():
+        assert opt["x"][k] == pytest.approx(v, rel=1e-6), f"optimum {k}"
+    assert opt["objective"] == pytest.approx(ref.objective, rel=1e-6) and opt["n_hf"] == ref.n_hf
     evs = client.get(f"/v1/studies/{sid}/evaluations", headers=h).json()["data"]
     points = [e["design_point"] for e in evs]
     for p in design:  # every training point has its row (the first ones, in order)
