@@ -131,6 +131,27 @@ class FitSpec:
     eq_weight : float
         Weight of the equation error (derivative fit) beside the simulation error in the
         refinement; keeps the model tied to the derivative data where windows are blind.
+    notch_harmonics : sequence of int
+        Rotor harmonics (multiples of the run's mean rotor speed, e.g. ``(3,)`` for 3P) removed
+        from the states by a zero-phase band-stop (``notch_width``: relative half-width) before
+        differentiating. The blade-passing forcing is not among the DFSM's inputs; left in, the
+        equation-error fit explains the 3P tower response by moving the tower mode onto 3P
+        (measured on the IEA-15 OpenFAST runs: fitted tower mode 0.36-0.40 Hz, 3P 0.38 Hz, the
+        tower-base moment's structural peak 0.53-0.55 Hz). Empty (default): no notch.
+    notch_width : float
+        Relative half-width of each notch band (``f (1 -+ notch_width)``).
+    thrust_path : bool
+        The wind and the blade pitch act on the platform's and tower's accelerations only
+        through the rotor thrust: the thrust (``rot_thrust``, OpenFAST RotThrust, needed in
+        every run) is fitted first on the wind, pitch, generator speed and the rates (the
+        hub's motion), then each second-order row on the states, that thrust, the wave
+        input and its lags; the composition is the row. A structural prior like the torque
+        balance of the generator-speed row: on closed-loop data the free regression splits
+        the rotor's force between correlated wind, pitch and states. Off by default: measured
+        (``benchmarks.controller_ranking --judge loo``, seed-1 OpenFAST runs of seven
+        controllers, each DOE controller replayed by a model fitted without it) mean |DEL
+        error| 30 % / 35 % at 14 / 16 m/s against 30 % / 66 % without, but the DEL rank
+        correlation at 14 m/s 0.03 against 0.71: not a better ranking.
     schedule_tau : float
         Low-pass time constant of the scheduling wind in simulation [s].
     min_duration : float
@@ -159,6 +180,9 @@ class FitSpec:
     eq_weight: float = 0.05
     schedule_tau: float = 30.0
     min_duration: float = 60.0
+    notch_harmonics: Sequence[int] = ()
+    notch_width: float = 0.12
+    thrust_path: bool = False
 
     def __post_init__(self) -> None:
         if self.emphasis is not None:
@@ -189,7 +213,7 @@ class FitSpec:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        for k in ("states", "inputs", "outputs", "first_order"):
+        for k in ("states", "inputs", "outputs", "first_order", "notch_harmonics"):
             d[k] = None if d[k] is None else list(d[k])
         d["input_lags"] = {k: list(v) for k, v in self.input_lags.items()}
         if self.row_regressors is not None:
@@ -231,11 +255,14 @@ class RunData:
     source: str
     mean_wind: float
     sha256: str | None = None
+    controller: str | None = None  # label of the controller the run was made with (meta["controller"])
+    thrust: np.ndarray | None = None  # rotor thrust [N] (FitSpec.thrust_path)
 
     def decimate(self, k: int) -> "RunData":
         s = slice(None, None, k)
         return RunData(self.t[s], self.X[:, s], self.Xdot[:, s], self.U[:, s], self.Y[:, s], self.source,
-                       self.mean_wind, self.sha256)
+                       self.mean_wind, self.sha256, self.controller,
+                       None if self.thrust is None else self.thrust[s])
 
 
 def _lag_filter(u: np.ndarray, dt: float, tau: float) -> np.ndarray:
@@ -257,7 +284,8 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     Derivatives are taken on the whole (resampled, optionally smoothed) record by cubic
     splines, then the first ``spec.transient`` seconds are dropped.
     """
-    needed = list(dict.fromkeys([*structure.states, *structure.inputs, *structure.outputs]))
+    needed = list(dict.fromkeys([*structure.states, *structure.inputs, *structure.outputs,
+                                 *(["rot_thrust"] if spec.thrust_path else [])]))
     if "wind_rotor_free" in needed and "wind_rotor_free" not in ts:
         ts = ts.with_signals({"wind_rotor_free": free_rotor_wind(ts)})
     ts = ts.select(needed)  # raises DataError naming the file and channel
@@ -274,6 +302,8 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     pos = ts.stack(structure.states)
     if spec.smooth_hz:
         pos = zero_phase_lowpass(pos, dt, spec.smooth_hz)
+    if spec.notch_harmonics:
+        pos = _notch_rotor_harmonics(pos, ts, dt, spec)
     d1, d2 = spline_derivatives(t, pos, order=2)
     so = [structure.states.index(s) for s in structure.second_order]
     U = ts.stack(structure.inputs)
@@ -288,17 +318,38 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     Y = ts.stack(structure.outputs)
     nominal = ts.meta.get("nominal_wind")
     mean_wind = float(nominal) if nominal is not None else float(np.mean(U[0, keep]))
+    ctrl = ts.meta.get("controller")
+    thrust = ts["rot_thrust"][keep] if spec.thrust_path else None
     return RunData(t[keep], X[:, keep], Xdot[:, keep], U[:, keep], Y[:, keep], ts.source,
-                   mean_wind, ts.meta.get("sha256"))
+                   mean_wind, ts.meta.get("sha256"), None if ctrl is None else str(ctrl), thrust)
+
+
+def _notch_rotor_harmonics(pos: np.ndarray, ts: TimeSeries, dt: float, spec: FitSpec) -> np.ndarray:
+    """Zero-phase band-stops at multiples of the run's mean rotor speed (after the transient)."""
+    name = "rot_speed" if "rot_speed" in ts else "gen_speed" if "gen_speed" in ts else None
+    if name is None:
+        raise DataError(f"{ts.source}: FitSpec.notch_harmonics needs rot_speed or gen_speed")
+    keep = ts.time >= ts.time[0] + spec.transient
+    f_rot = float(np.mean(ts[name][keep])) / (2 * np.pi)
+    nyq = 0.5 / dt
+    for h in spec.notch_harmonics:
+        lo, hi = h * f_rot * (1 - spec.notch_width), h * f_rot * (1 + spec.notch_width)
+        if not 0 < lo < hi < nyq:
+            continue
+        sos = butter(2, [lo / nyq, hi / nyq], btype="bandstop", output="sos")
+        pos = sosfiltfilt(sos, pos, axis=-1)
+    return pos
 
 
 # --------------------------------------------------------------------------- per-bin math
 class _BinProblem:
     """Scaled regression data and structure of one bin."""
 
-    def __init__(self, runs: list[RunData], st: ModelStructure, emphasis: Sequence[float] | None = None):
+    def __init__(self, runs: list[RunData], st: ModelStructure, emphasis: Sequence[float] | None = None,
+                 thrust_path: bool = False):
         self.st = st
         self.runs = runs
+        self.thrust_path = thrust_path and all(r.thrust is not None for r in runs)
         self.rows = st.unknown_rows
         X = np.hstack([r.X for r in runs])
         U = np.hstack([r.U for r in runs])
@@ -375,9 +426,46 @@ class _BinProblem:
                 sol = np.linalg.solve(G, Ps[cols] @ Ts[i] / N + lam * ref[i, cols])
             out[i, cols] = sol
         result = self.from_scaled(out)
+        if prior is None and self.thrust_path:
+            result = self._thrust_rows(result)
         if prior is None:
             self._ls = result
         return result
+
+    def _thrust_rows(self, Theta: np.ndarray) -> np.ndarray:
+        """Second-order rows through the rotor thrust (:attr:`FitSpec.thrust_path`), physical units."""
+        st = self.st
+        names = st.regressor_names
+        n_s = len(st.states)
+        w_in = st.inputs[0]
+        t_cols = [names.index(n) for n in (w_in, "pitch", "gen_speed", *(f"d_{s}" for s in st.second_order), "1")
+                  if n in names]
+        T = np.hstack([r.thrust for r in self.runs])
+        P = self.Phi[t_cols]
+        sc = P.std(axis=1)
+        sc[sc == 0] = 1.0
+        th, *_ = np.linalg.lstsq((P / sc[:, None]).T, T, rcond=None)
+        theta_T = np.zeros(len(names))
+        theta_T[t_cols] = th / sc                          # T ~ theta_T @ Phi
+        T_hat = theta_T @ self.Phi
+        wave_cols = [j for j, n in enumerate(names) if n == "wave" or n.startswith("lag_wave")]
+        x_cols = list(range(st.n_x))
+        out = Theta.copy()
+        for i, r in enumerate(self.rows):
+            if r < n_s:  # first-order rows (generator speed) keep their own regression
+                continue
+            cols = sorted(set(x_cols) | set(wave_cols))
+            R = np.vstack([self.Phi[cols], T_hat[None], np.ones((1, T_hat.size))])
+            rs = R.std(axis=1)
+            rs[rs == 0] = 1.0
+            coef, *_ = np.linalg.lstsq((R / rs[:, None]).T, self.T[i], rcond=None)
+            coef = coef / rs
+            row = np.zeros(len(names))
+            row[cols] = coef[:len(cols)]
+            row += coef[len(cols)] * theta_T
+            row[-1] += coef[-1]
+            out[i] = row * self.mask[i]
+        return out
 
     def assemble(self, Theta):
         """Full ``A, B, c`` (batched over leading axes of Theta)."""
@@ -766,11 +854,30 @@ def _fit_bin(bp: _BinProblem, spec: FitSpec, neighbour: dict | None, s_points: S
         rep["sim_cost_before_refine"] = sim_before
         rep["sim_cost"] = _sim_cost(win, bp, Theta)
     rep["modes"] = modal_summary(A)
+    rep["controllers"] = _controller_split(bp, Theta, CDy)
     rep["solve_s"] = _time.perf_counter() - t0
     X = np.hstack([r.X for r in bp.runs])
     U = np.hstack([r.U for r in bp.runs])
     return {"Theta": Theta, "A": A, "B": B, "c": c, "C": C, "D": D, "y0": y0, "report": rep,
             "u_op": U.mean(axis=1), "x_op": X.mean(axis=1)}
+
+
+def _controller_split(bp: _BinProblem, Theta: np.ndarray, CDy: np.ndarray) -> dict:
+    """Per controller label: runs, samples and the fitted model's equation and output errors on
+    that controller's samples alone (normalized by the bin's spread, as ``nrmse_xdot``)."""
+    labels = [r.controller or "(unlabelled)" for r in bp.runs]
+    edges = np.cumsum([0] + [r.t.size for r in bp.runs])
+    ys = bp.Y.std(axis=1)
+    ys[ys == 0] = 1.0
+    out = {}
+    for lab in dict.fromkeys(labels):
+        cols = np.concatenate([np.arange(edges[j], edges[j + 1]) for j, l in enumerate(labels) if l == lab])
+        Phi, T, Y = bp.Phi[:, cols], bp.T[:, cols], bp.Y[:, cols]
+        e_x = np.sqrt(np.mean((Theta @ Phi - T) ** 2, axis=1)) / bp.st_t
+        e_y = np.sqrt(np.mean((CDy @ Phi - Y) ** 2, axis=1)) / ys
+        out[lab] = {"n_runs": labels.count(lab), "n_samples": int(cols.size),
+                    "nrmse_xdot": float(np.mean(e_x)), "nrmse_y": float(np.mean(e_y))}
+    return out
 
 
 def _group(runs: list[RunData], width: float) -> dict[float, list[RunData]]:
@@ -830,7 +937,7 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
     results: dict[int, dict] = {}
     s_points = [0.25, 0.5, 0.75]
     for i, nb in _walk_order(len(keys), start):
-        bp = _BinProblem(groups[keys[i]], st, spec.emphasis)
+        bp = _BinProblem(groups[keys[i]], st, spec.emphasis, spec.thrust_path)
         warm = pri = None
         if prior is not None:
             pm = prior.matrices(winds[i])
@@ -865,7 +972,20 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
     if not worst <= -spec.margin:  # cannot happen: every bin and interval was checked densely
         raise DFSMError(f"internal: fitted model has an eigenvalue with real part {worst:.3g} 1/s at "
                         f"wind {at:.2f} m/s (margin {spec.margin:g})")
+    split: dict = {}
+    for i in order:
+        for lab, v in results[i]["report"]["controllers"].items():
+            d = split.setdefault(lab, {"n_runs": 0, "n_samples": 0, "winds": [], "_x": 0.0, "_y": 0.0})
+            d["n_runs"] += v["n_runs"]
+            d["n_samples"] += v["n_samples"]
+            d["winds"].append(float(winds[i]))
+            d["_x"] += v["nrmse_xdot"] * v["n_samples"]
+            d["_y"] += v["nrmse_y"] * v["n_samples"]
+    controllers = {lab: {"n_runs": d["n_runs"], "n_samples": d["n_samples"], "winds": d["winds"],
+                         "nrmse_xdot": d["_x"] / d["n_samples"], "nrmse_y": d["_y"] / d["n_samples"]}
+                   for lab, d in split.items()}
     model.report = {
+        "controllers": controllers,
         "bins": [results[i]["report"] for i in order],
         "max_real_eig_grid": worst,
         "max_real_eig_at": at,
@@ -875,9 +995,14 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
     model.meta = {
         "fit_spec": spec.to_dict(),
         "training": [{"source": r.source, "sha256": r.sha256, "mean_wind": r.mean_wind,
-                      "duration_s": float(r.t[-1] - r.t[0])} for r in data],
+                      "duration_s": float(r.t[-1] - r.t[0]), "controller": r.controller} for r in data],
         "library_version": __version__,
         "warm_started_from": prior.fingerprint() if prior is not None else None,
+        # range of each physical state over the training data (SI): closed-loop runs that leave
+        # it by far are failed as diverged (dfsm_core.simulate)
+        "state_range": {name: [float(np.min(np.hstack([r.X[j] for r in data]))),
+                               float(np.max(np.hstack([r.X[j] for r in data])))]
+                        for j, name in enumerate(st.states)},
     }
     return model
 

@@ -76,6 +76,8 @@ from __future__ import annotations
 import time
 from typing import Any, Callable, Mapping, NamedTuple
 
+import numpy as np
+
 from ._validation import DFSMError
 from .dfsm import DFSM
 from .identify import FitSpec, fit_dfsm, update_dfsm
@@ -86,6 +88,7 @@ from .optimize.evaluators import ControllerEvaluator
 from .optimize.multiobjective import CCDResult, nested_ccd
 from .optimize.problem import IterationRecord, OptimizeResult, Problem
 from .study_spec import (  # the spec model (re-exported: ``dfsm_core.studies`` import paths keep working)
+    DEFAULT_DESIGN_POINTS,
     KINDS,
     STUDY_FIDELITIES,
     CCDSpec,
@@ -130,6 +133,8 @@ __all__ = [
     "build_study",
     "run_study",
     "fit_dfsm_at",
+    "training_design",
+    "DEFAULT_DESIGN_POINTS",
 ]
 
 Progress = Callable[[str, dict], Any]
@@ -154,7 +159,27 @@ def _emit(progress: Progress | None, event: str, **info: Any) -> None:
         progress(event, info)
 
 
-def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
+def training_design(spec: "StudySpec", build: "DFSMBuildSpec", *, update: bool = False) -> list[dict[str, float]]:
+    """The controller points a study's DFSM is trained on: the build point (``x_init``) first,
+    then ``build.design_points`` points spread over the variables' box (greedy maximin, away
+    from ``x_init`` and each other; deterministic)."""
+    from .optimize.doe import space_filling
+
+    first = _build_point(spec, build)
+    k = build.n_design_points(update)
+    if k == 0:
+        return [first]
+    problem = spec.problem()
+    u0 = problem.to_unit(first, "dfsm.build.at", check_bounds=False)
+    unit = space_filling(problem, k, include=[np.clip(u0, 0.0, 1.0)], seed=0)
+    return [first] + [{**first, **problem.from_unit(u)} for u in unit]
+
+
+def _point_label(j: int) -> str:
+    return "x_init" if j == 0 else f"design_{j}"
+
+
+def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float] | Sequence[Mapping[str, float]], *,
                 load_cases: LoadCaseSet | None = None, fit: Mapping[str, Any] | None = None,
                 update_from: DFSM | None = None, prior_weight: float = 1e-2,
                 progress: Progress | None = None) -> tuple[DFSM, dict]:
@@ -164,8 +189,12 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
     ----------
     evaluator : ControllerEvaluator
         Supplies the plant, the controller tuning and the cache.
-    point : dict
-        Controller point the training runs are simulated at (e.g. ``x0``).
+    point : dict or list of dict
+        Controller point the training runs are simulated at (e.g. ``x0``), or several (a
+        training design, :func:`training_design`): the runs of all are fitted together, each
+        labelled with its point (``meta["controller"]``: ``x_init``, ``design_1``, ...; the fit
+        report's ``controllers`` split). A failed run of a design point other than the first
+        drops that point (``info["dropped"]``); a failed first point fails the fit.
     load_cases : LoadCaseSet, optional
         Training cases; default the evaluator's own (the runs are then also the cached
         high-fidelity evaluation of ``point`` and count in ``evaluator.n_simulated``).
@@ -192,11 +221,25 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
         The training runs failed, or the fit refused them (too short, missing signals).
     """
     ev = evaluator if load_cases is None else evaluator.replace(load_cases=load_cases)
+    points = [dict(point)] if isinstance(point, Mapping) else [dict(p) for p in point]
+    if not points:
+        raise StudyError("dfsm: no training point given")
     t0 = time.perf_counter()
-    res, runs = ev.simulate_runs(point, "high")
+    runs, dropped, res = [], [], None
+    for j, p in enumerate(points):
+        r, rs = ev.simulate_runs(p, "high")
+        if j == 0:
+            res = r
+        if r.failed or not rs:
+            if j == 0:
+                raise StudyError(f"dfsm: the high-fidelity training runs at {p} failed: {r.reason}")
+            dropped.append({"point": p, "reason": r.reason})
+            continue
+        for ts in rs:
+            ts.meta["controller"] = _point_label(j)
+            ts.meta["design_point"] = dict(p)
+        runs.extend(rs)
     hf_s = time.perf_counter() - t0
-    if res.failed or not runs:
-        raise StudyError(f"dfsm: the high-fidelity training runs at {dict(point)} failed: {res.reason}")
     fit = dict(fit or {})
     fit.setdefault("transient", min(c.transient for c in ev.load_cases))
     spec = FitSpec.from_dict(dict(fit))
@@ -209,12 +252,14 @@ def fit_dfsm_at(evaluator: ControllerEvaluator, point: Mapping[str, float], *,
         raise StudyError(f"dfsm: fitting on {len(runs)} high-fidelity run(s) failed: {exc}") from None
     fit_s = time.perf_counter() - t1
     info = {"hf_runs": len(runs), "hf_s": hf_s, "fit_s": fit_s, "result": res, "margin": margin,
+            "points": points, "dropped": dropped,
             "max_real_eig_grid": float(model.report.get("max_real_eig_grid", float("nan"))),
             "winds": [float(w) for w in model.winds], "updated": update_from is not None,
-            "cases": len(ev.load_cases), "duration": float(max(c.duration for c in ev.load_cases))}
+            "cases": len(ev.load_cases) * len(points), "duration": float(max(c.duration for c in ev.load_cases))}
     if ev is not evaluator:
         evaluator.training.append({k: v for k, v in info.items() if k != "result"})
     _emit(progress, "dfsm_built", **{k: v for k, v in info.items() if k != "result"})
+    info["runs"] = runs  # the training set (not in the progress event), for a refit (refit_from_hf)
     return model, info
 
 
@@ -238,6 +283,11 @@ def _build_point(spec: StudySpec, build: DFSMBuildSpec) -> dict[str, float]:
 
 def build_study(spec: StudySpec, progress: Progress | None = None, *,
                 cache: EvaluationCache | None = None) -> BuiltStudy:
+    return _build(spec, progress, cache)[0]
+
+
+def _build(spec: StudySpec, progress: Progress | None, cache: EvaluationCache | None
+           ) -> tuple[BuiltStudy, list]:
     """``spec -> (Problem, evaluator, x0)``.
 
     For fidelity ``low`` and ``multi`` the evaluator carries the DFSM: loaded from
@@ -257,6 +307,7 @@ def build_study(spec: StudySpec, progress: Progress | None = None, *,
         spec = StudySpec.from_dict(spec)
     problem = spec.problem()
     ev = _evaluator(spec, _nominal_plant(spec), cache)
+    runs: list = []
     if spec.fidelity in ("low", "multi"):
         if spec.dfsm.model is not None:
             try:
@@ -268,10 +319,87 @@ def build_study(spec: StudySpec, progress: Progress | None = None, *,
             build = spec.dfsm.build or DFSMBuildSpec()
             lcs = build.load_cases(spec.load_cases)
             same = lcs.key() == ev.load_cases.key()
-            model, _ = fit_dfsm_at(ev, _build_point(spec, build), load_cases=None if same else lcs,
-                                   fit=build.fit, progress=progress)
+            model, info = fit_dfsm_at(ev, training_design(spec, build), load_cases=None if same else lcs,
+                                      fit=build.fit, progress=progress)
+            runs = info["runs"]
         ev = ev.replace(model=model, keep_counts=True)
-    return BuiltStudy(problem, ev, dict(spec.x0))
+    return BuiltStudy(problem, ev, dict(spec.x0)), runs
+
+
+class _RefitOnHF:
+    """Evaluator wrapper of ``dfsm.build.refit_from_hf``: after each HF batch the batch's runs
+    join the DFSM's training set and the DFSM is refitted
+    (:func:`~dfsm_core.identify.update_dfsm`, ridge pull towards the current model).
+
+    The new model is only *pending* until :meth:`apply` is called between a reply and the next
+    request of the trust region, which declares the change
+    (``TrustRegion.set_lf_version``: the LF values are dropped and the correction recomputed
+    at the centre, so no ratio compares two models). A trust region without that hook keeps
+    the first model (a warning says so): refitting under it would compare models.
+    """
+
+    def __init__(self, inner: ControllerEvaluator, runs: list, build: DFSMBuildSpec, progress: Progress | None):
+        self.inner = inner
+        self.runs = list(runs)
+        self.build = build
+        self.progress = progress
+        self.version = 0
+        self.refits: list[dict] = []
+        self._pending = None
+        self._warned = False
+
+    def __getattr__(self, name):  # everything else is the evaluator's (cache, key, n_simulated, ...)
+        return getattr(self.inner, name)
+
+    def evaluate(self, points, fidelity):
+        if fidelity != "high":
+            return self.inner.evaluate(points, fidelity)
+        out, new = [], []
+        for p in points:
+            if self.inner.cache.get(self.inner.key(p, "high")) is not None:  # paid before: no new runs
+                out.extend(self.inner.evaluate([p], "high"))
+                continue
+            r, rs = self.inner.simulate_runs(p, "high")
+            out.append(r)
+            if not r.failed:
+                for ts in rs:
+                    ts.meta["controller"] = f"hf_{len(self.refits) + 1}"
+                new.extend(rs)
+        if new:
+            fit = dict(self.build.fit)
+            fit.setdefault("transient", min(c.transient for c in self.inner.load_cases))
+            t0 = time.perf_counter()
+            try:
+                model = update_dfsm(self.inner.model, self.runs + new, FitSpec.from_dict(fit),
+                                    prior_weight=self.build.prior_weight if hasattr(self.build, "prior_weight")
+                                    else 1e-2)
+            except DFSMError as exc:  # keep the current model; the study goes on
+                self.refits.append({"runs": len(self.runs) + len(new), "error": str(exc)})
+            else:
+                self.runs.extend(new)
+                self._pending = model
+                self.refits.append({"runs": len(self.runs), "fit_s": time.perf_counter() - t0,
+                                    "fingerprint": model.fingerprint()})
+                _emit(self.progress, "dfsm_refit", runs=len(self.runs), fit_s=self.refits[-1]["fit_s"])
+        return out
+
+    def apply(self, machine) -> bool:
+        """Swap in the pending model and tell the trust region; False when nothing changed."""
+        if self._pending is None:
+            return False
+        hook = getattr(machine, "set_lf_version", None)
+        if hook is None:
+            if not self._warned:
+                import warnings as _w
+                _w.warn("dfsm.build.refit_from_hf: this trust region cannot be told that its LF changed; "
+                        "the study keeps its first DFSM", RuntimeWarning, stacklevel=2)
+                self._warned = True
+            self._pending = None
+            return False
+        self.inner = self.inner.replace(model=self._pending, keep_counts=True)
+        self._pending = None
+        self.version += 1
+        return bool(hook(self.version))
 
 
 class _Reporting:
@@ -291,7 +419,12 @@ class _Reporting:
 
 
 def _solve(spec: StudySpec, problem: Problem, ev: Any, x0: Mapping[str, float], progress: Progress | None,
-           label: str = "") -> OptimizeResult:
+           label: str = "", runs: list | None = None) -> OptimizeResult:
+    build = spec.dfsm.build or DFSMBuildSpec()
+    refit = None
+    if spec.fidelity == "multi" and build.refit_from_hf and runs:
+        refit = _RefitOnHF(ev, runs, build, progress)
+        ev = refit
     rep = _Reporting(ev if not isinstance(ev, _Reporting) else ev.inner, progress, label)
     opt = spec.optimizer
     if spec.fidelity == "low":
@@ -302,6 +435,8 @@ def _solve(spec: StudySpec, problem: Problem, ev: Any, x0: Mapping[str, float], 
     seen = {"n": 0}
 
     def cb(machine):
+        if refit is not None:
+            refit.apply(machine)
         h = machine._s["history"]
         if h and seen["n"] != len(h):
             seen["n"] = len(h)
@@ -340,9 +475,9 @@ def run_study(spec: StudySpec | Mapping, progress: Progress | None = None, *,
     if not isinstance(spec, StudySpec):
         spec = StudySpec.from_dict(spec)
     t0 = time.perf_counter()
-    problem, ev, x0 = build_study(spec, progress, cache=cache)
+    (problem, ev, x0), runs = _build(spec, progress, cache)
     if spec.kind == "controller":
-        res = _solve(spec, problem, ev, x0, progress)
+        res = _solve(spec, problem, ev, x0, progress, runs=runs)
         _emit(progress, "done", wall_s=time.perf_counter() - t0, stats=ev.stats())
         return res
     return _run_ccd(spec, problem, ev, x0, progress, t0)
@@ -366,7 +501,7 @@ def _run_ccd(spec: StudySpec, problem: Problem, nominal_ev: ControllerEvaluator,
             if spec.fidelity in ("low", "multi"):
                 upd = ccd.update
                 lcs = upd.load_cases(spec.load_cases)
-                model, _ = fit_dfsm_at(ev, _build_point(spec, upd), load_cases=lcs, fit=upd.fit,
+                model, _ = fit_dfsm_at(ev, training_design(spec, upd, update=True), load_cases=lcs, fit=upd.fit,
                                        update_from=nominal_ev.model if isinstance(nominal_ev.model, DFSM) else None,
                                        prior_weight=upd.prior_weight, progress=progress)
                 ev = ev.replace(model=model, keep_counts=True)

@@ -67,6 +67,7 @@ __all__ = [
     "WeibullSpec", "HFSpec", "ControllerSpec", "DFSMBuildSpec", "DFSMUpdateSpec", "DFSMSpec", "OptimizerSpec",
     "SubproblemSpec", "CCDSpec", "KINDS", "STUDY_FIDELITIES", "FileAccess", "SpecLimits", "load_study",
     "parse_fit_options", "study_json_schema", "spec_reference_markdown", "public_spec", "FILE_FIELDS",
+    "DEFAULT_DESIGN_POINTS",
 ]
 
 #: Study kinds.
@@ -809,6 +810,15 @@ def _at(v: Any) -> Union[str, dict]:
     raise ValueError(f"must be 'x0' or a point {{name: value}}; got {_short(v)}")
 
 
+#: Controller points of a study's DFSM training design besides ``dfsm.build.at`` (the
+#: spec's ``dfsm.build.design_points``), see :func:`dfsm_core.studies.training_design`.
+#: Measured on the real OpenFAST runs of the seven ROSCO-toolbox design points (seed 1, 14
+#: and 16 m/s; fit on the nominal runs plus those of k other design points, all seven
+#: replayed with the real ROSCO): mean |tower-base DEL error| 50 % / 67 % with k = 0 (2 runs
+#: diverged), 26 % / 44 % with k = 2, 27 % / 47 % with k = 4: two points buy the gain.
+DEFAULT_DESIGN_POINTS = 2
+
+
 class DFSMBuildSpec(_Spec):
     """Which high-fidelity runs a DFSM is fitted on (default: the load cases at x0)."""
 
@@ -822,6 +832,23 @@ class DFSMBuildSpec(_Spec):
     duration: OptPosNum = _unit("s", "Length of the training runs; default the load cases'", default=None)
     transient: OptNonNegNum = _unit("s", "Transient of the training runs; default the load cases'", default=None)
     fit: FitOptions = Field(default_factory=dict, description="FitSpec fields (validated like POST /v1/models).")
+    design_points: Optional[int] = Field(
+        None, ge=0, le=16, strict=True,
+        description="Controller points of the training design besides `at`, spread over the variables' box "
+                    "(HF runs at each); default 2 for a build (DEFAULT_DESIGN_POINTS), 0 for a ccd update.")
+
+    refit_from_hf: bool = Field(
+        False, strict=True,
+        description="fidelity multi, library runs (dfsm_core.studies.run_study): after each HF batch add its runs to "
+                    "the DFSM's training set and refit (ridge pull towards the current model); the trust region "
+                    "recomputes its correction at the centre for the new model. Off by default (not measured "
+                    "to help yet); the service and dfsm run refuse it.")
+
+    def n_design_points(self, update: bool = False) -> int:
+        """The training design's size besides ``at`` (``None``: the default of a build / an update)."""
+        if self.design_points is not None:
+            return int(self.design_points)
+        return 0 if update else DEFAULT_DESIGN_POINTS
 
     @field_validator("mean_winds", mode="before")
     @classmethod

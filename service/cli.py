@@ -42,7 +42,9 @@ def _load_spec(path: Optional[Path]) -> dict:
 
 @app.command()
 def fit(
-    data: List[Path] = typer.Argument(..., help="Training runs: OpenFAST .outb/.out, .csv or .parquet."),
+    data: List[str] = typer.Argument(..., help="Training runs: OpenFAST .outb/.out, .csv or .parquet; "
+                                     "LABEL=PATH names the controller a run was made with (runs of several "
+                                     "controllers are fitted together; the report splits the fit by label)."),
     output: Path = typer.Option(..., "-o", "--output", help="Model file to write (.dfsm.npz)."),
     spec_file: Optional[Path] = typer.Option(None, "--spec", help="YAML/JSON file of FitSpec fields."),
     wind: str = typer.Option("auto", help="Wind input and scheduling variable: 'auto' (rotor-free when the runs have "
@@ -73,7 +75,13 @@ def fit(
         if winds[wind] is not None:
             rest = tuple(spec.inputs[1:]) if spec.inputs else ("gen_torque", "pitch", "wave")
             spec.inputs = (winds[wind],) + rest
-        runs = [read_run(p) for p in data]
+        runs = []
+        for item in data:
+            label, path = _labelled(item)
+            ts = read_run(path)
+            if label is not None:
+                ts.meta["controller"] = label
+            runs.append(ts)
         spec = spec.resolved(runs)
     except (DFSMError, ValueError, TypeError) as exc:
         _fail(str(exc))
@@ -110,8 +118,35 @@ def fit(
                       f"{md['max_real']:+.4f}", f"{_mean(b['nrmse_xdot']):.3f}", f"{_mean(b['nrmse_y']):.3f}",
                       "-" if sim is None else f"{_mean(sim):.3f}", modes, f"{b['solve_s']:.2f}")
     out.print(table)
+    ctrls = model.report.get("controllers", {})
+    if len(ctrls) > 1:
+        split = Table(title="fit by controller (errors of the fitted model on each controller's runs)")
+        for col in ("controller", "runs", "bins [m/s]", "NRMSE xdot", "NRMSE y"):
+            split.add_column(col, justify="right")
+        for lab, c in ctrls.items():
+            split.add_row(lab, str(c["n_runs"]), " ".join(f"{w:.1f}" for w in c["winds"]),
+                          f"{c['nrmse_xdot']:.3f}", f"{c['nrmse_y']:.3f}")
+        out.print(split)
     out.print(f"max real eigenvalue over the scheduled range: {model.report['max_real_eig_grid']:+.5f} 1/s "
               f"(at {model.report['max_real_eig_at']:.2f} m/s); construction {model.report['construction_s']:.2f} s")
+
+
+def _labelled(item: str) -> tuple[Optional[str], Path]:
+    """``LABEL=PATH`` -> (label, path); a plain path (or one that exists as written) -> (None, path)."""
+    if "=" in item and not Path(item).exists():
+        label, _, path = item.partition("=")
+        if label.strip() and path:
+            return label.strip(), Path(path)
+    return None, Path(item)
+
+
+def _controller_output_to_stderr():
+    """ROSCO prints its banner and warnings on the process's stdout (file descriptor 1):
+    forward them to stderr, so stdout holds only what the command prints (one JSON document
+    with ``--json``)."""
+    from dfsm_core.control.rosco import forward_stdout
+
+    return forward_stdout(2)
 
 
 def _controller_factory(kind: str, discon: Path):
@@ -149,7 +184,8 @@ def validate(
     try:
         model = DFSM.load(model_path)
         runs = [read_run(p) for p in data]
-        report = validate_dfsm(model, runs, make, t_start=t_start)
+        with _controller_output_to_stderr():
+            report = validate_dfsm(model, runs, make, t_start=t_start)
     except (DFSMError, ValueError, OSError) as exc:
         _fail(str(exc))
     result = {"summary": report.summary(), "runs": report.runs}
@@ -163,16 +199,17 @@ def validate(
         return
     table = Table(title=f"closed-loop validation of {model_path.name} with {controller}")
     for col in ("run", "failed", "pitch rms [deg]", "gen speed rms [rpm]", "power std ratio",
-                "ptfm pitch std ratio", "DEL err"):
+                "ptfm pitch std ratio", "DEL err", "tower PSD peak [Hz] DFSM / HF"):
         table.add_column(col, justify="right")
     for r in report.runs:
         if r["failed"]:
-            table.add_row(Path(r["source"]).name, f"yes: {r['reason']}", "", "", "", "", "")
+            table.add_row(Path(r["source"]).name, f"yes: {r['reason']}", "", "", "", "", "", "")
             continue
         s = r["signals"]
         table.add_row(Path(r["source"]).name, "no", f"{s['pitch']['rms']:.2f}", f"{s['gen_speed']['rms']:.2f}",
                       f"{s['gen_power']['std_ratio']:.2f}", f"{s['ptfm_pitch']['std_ratio']:.2f}",
-                      f"{r['del_rel_err']:+.1%}")
+                      f"{r['del_rel_err']:+.1%}",
+                      f"{r.get('tower_peak_hz_sim', float('nan')):.3f} / {r.get('tower_peak_hz_ref', float('nan')):.3f}")
     out.print(table)
     out.print(json.dumps(result["summary"]))
 
@@ -219,11 +256,12 @@ def simulate(
                   disable=as_json or not err.is_terminal) as progress:
         task = progress.add_task("", total=len(groups))
         for idx in groups:
-            ctrl = make(dt, len(idx))
-            try:
-                res = run_sim(DFSMPlant(model), ctrl, {k: v[idx] for k, v in env.items()}, dt)
-            finally:
-                ctrl.close()
+            with _controller_output_to_stderr():
+                ctrl = make(dt, len(idx))
+                try:
+                    res = run_sim(DFSMPlant(model), ctrl, {k: v[idx] for k, v in env.items()}, dt)
+                finally:
+                    ctrl.close()
             for j, i in enumerate(idx):
                 c = cases[i]
                 row = {"mean_wind": c.mean_wind, "seed": c.seed, "failed": bool(res.failed[j]), "reason": res.reasons[j]}

@@ -11,11 +11,13 @@ import pytest
 from dfsm_core.optimize import OptimizeResult
 from dfsm_core.optimize.evaluators import EvaluatorError, default_discon_path
 from dfsm_core.studies import (
+    DEFAULT_DESIGN_POINTS,
     StudySpec,
     StudySpecError,
     build_study,
     load_study,
     run_study,
+    training_design,
 )
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -82,6 +84,8 @@ def spec_with(**changes):
      r"^hf\.plant: plant parameters apply to the reference plant only"),
     ({"dfsm": {"model": "missing.dfsm.npz"}}, r"^dfsm\.model: file .* not found"),
     ({"dfsm": {"build": {"fit": {"margins": 1}}}}, r"^dfsm\.build\.fit\.margins: unknown field"),
+    ({"dfsm": {"build": {"design_points": -1}}}, r"^dfsm\.build\.design_points: Input should be greater than or equal to 0"),
+    ({"dfsm": {"build": {"design_points": 1.5}}}, r"^dfsm\.build\.design_points: Input should be a valid integer"),
     ({"variables__1": {"name": "column_spacing", "lower": 40, "upper": 60, "x0": 50}},
      r"^variables\[1\]\.name: plant variable 'column_spacing' needs fidelity 'high'"),
 ])
@@ -178,8 +182,10 @@ def test_tiny_multifidelity_study_runs_end_to_end(template):
     kinds = [e for e, _ in events]
     assert kinds[0] == "dfsm_built" and kinds[-1] == "done" and "evaluation" in kinds
     stats = events[-1][1]["stats"]
-    # the DFSM training runs at x0 are the HF evaluation of x0: counted once
-    assert stats["high"]["simulated"] == res.n_hf
+    # the DFSM training runs at x0 are the HF evaluation of x0 (counted once); the training
+    # design's other points are HF runs too (a later request of one is a cache hit)
+    assert res.n_hf <= stats["high"]["simulated"] <= res.n_hf + DEFAULT_DESIGN_POINTS
+    assert stats["high"]["simulated"] > res.n_hf or DEFAULT_DESIGN_POINTS == 0
     assert res.feasible and res.fun <= 1.0 + 1e-12  # never worse than x0 (scaled objective 1 there)
 
 
@@ -244,3 +250,54 @@ def test_optimizer_spec_stages_removed_and_max_hf_is_the_trust_region_budget():
         parse({"max_hf": 5, "trust_region": {"max_hf": 6}})
     tr = parse({"max_hf": 12, "trust_region": {"fd_step": 0.03}}).trust_region_options()
     assert tr.max_hf == 12 and tr.fd_step == 0.03 and tr.gradient == "fd" and tr.hessian == "sr1"
+
+
+def test_training_design_is_x_init_plus_space_filling_points():
+    spec = StudySpec.from_dict(spec_with(dfsm={"build": {"design_points": 4}}))
+    pts = training_design(spec, spec.dfsm.build)
+    assert pts[0] == {"omega_pc": 0.18, "Fl_Kp": -4.9} and len(pts) == 5
+    assert pts == training_design(spec, spec.dfsm.build)  # deterministic
+    problem = spec.problem()
+    u = np.array([problem.to_unit(p) for p in pts])  # inside the bounds (to_unit checks)
+    d = np.linalg.norm(u[:, None] - u[None], axis=2)[np.triu_indices(5, 1)]
+    # spread: 5 points in the unit square, closest pair at least 0.35 apart (a 3x3 grid has 0.5)
+    assert d.min() > 0.35, d
+    # default size; an update (ccd) trains at its point only
+    default = StudySpec.from_dict(spec_with())
+    assert len(training_design(default, default.dfsm.build)) == 1 + DEFAULT_DESIGN_POINTS
+    assert len(training_design(default, default.dfsm.build, update=True)) == 1
+
+
+@pytest.mark.filterwarnings("ignore::dfsm_core.optimize.problem.OptimizeWarning")
+def test_refit_from_hf_adds_the_batch_runs_and_tells_the_trust_region(template):
+    from dfsm_core.studies import _build, _RefitOnHF
+
+    spec = StudySpec.from_dict(spec_with(dfsm={"build": {"design_points": 0, "refit_from_hf": True,
+                                                         "fit": {"margin": 0.01}}}))
+    (problem, ev, x0), runs = _build(spec, None, None)
+    assert len(runs) == 1 and spec.dfsm.build.refit_from_hf
+    r = _RefitOnHF(ev, runs, spec.dfsm.build, None)
+    before = ev.model.fingerprint()
+    x1 = {"omega_pc": 0.24, "Fl_Kp": -12.0}
+    out = r.evaluate([x0, x1], "high")  # x0: paid for by the training (cached); x1: new runs
+    assert [o.failed for o in out] == [False, False] and len(r.runs) == 2
+    assert r.evaluate([x1], "high")[0].metrics == out[1].metrics and len(r.runs) == 2  # cached: nothing new
+
+    class Machine:
+        versions = []
+
+        def set_lf_version(self, v):
+            self.versions.append(v)
+            return True
+
+    m = Machine()
+    assert r.apply(m) and m.versions == [1] and r.version == 1
+    assert r.inner.model.fingerprint() != before
+    assert r.inner.model.meta["warm_started_from"] == before
+    assert not r.apply(m)  # nothing pending
+    # a trust region without the hook keeps the first model, with a warning
+    r2 = _RefitOnHF(ev, runs, spec.dfsm.build, None)
+    r2.evaluate([{"omega_pc": 0.12, "Fl_Kp": -30.0}], "high")
+    with pytest.warns(RuntimeWarning, match="keeps its first DFSM"):
+        assert not r2.apply(object())
+    assert r2.inner.model.fingerprint() == before
