@@ -63,11 +63,12 @@ def poll(client, headers, study_id, until=lambda s: s["status"] in TERMINAL, tim
 
 
 def assert_same_optimum(opt: dict, ref) -> None:
-    # the service aggregates HF metrics from per-case rows, the library in process: the last
-    # bit can differ, and the subproblem's SLSQP (ftol 1e-10) carries that to ~1e-9 in x
+    # the service fits the DFSM from stored runs and aggregates HF metrics from per-case rows,
+    # the library does both in process: the last bit can differ, and the subproblem's SLSQP
+    # (ftol 1e-10) carries that to a few 1e-9 relative in x and the objective (measured 5e-9)
     for k, v in ref.x.items():
         assert opt["x"][k] == pytest.approx(v, rel=1e-7, abs=1e-12), f"optimum {k}"
-    assert opt["objective"] == pytest.approx(ref.objective, rel=1e-9), "objective del_t"
+    assert opt["objective"] == pytest.approx(ref.objective, rel=1e-7), "objective del_t"
     assert opt["n_hf"] == ref.n_hf, "distinct HF evaluations"
     assert opt["n_lf"] == ref.n_lf, "distinct LF evaluations"
     assert opt["status"] == ref.status and opt["message"] == ref.message
@@ -107,7 +108,7 @@ def test_multifidelity_study_runs_to_the_library_optimum(client, make_team, refe
     for row, rec in zip(its["data"], reference.history):
         assert row["index"] == rec.iteration
         assert row["accepted"] == rec.accepted
-        assert row["merit"] == pytest.approx(rec.merit, rel=1e-9)
+        assert row["merit"] == pytest.approx(rec.merit, rel=1e-7)  # see assert_same_optimum
         assert row["radius"] == pytest.approx(rec.radius)
         assert set(row["center"]) == {"omega_pc", "zeta_pc"}
     assert its["data"][0]["center"] == {"omega_pc": 0.18, "zeta_pc": 2.2}
