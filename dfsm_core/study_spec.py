@@ -830,10 +830,14 @@ class DFSMUpdateSpec(DFSMBuildSpec):
     prior_weight: NonNegNum = _unit("-", "Ridge pull towards the nominal model", default=1e-2)
 
 
+#: Largest row id (the database's 32-bit integer keys).
+_MAX_ID = 2**31 - 1
+
+
 class DFSMSpec(_Spec):
     """The low-fidelity model: a stored model (by id), a model file, or a build on HF runs."""
 
-    model_id: Optional[int] = Field(None, ge=1, description="A done model of the team (POST /v1/models, or one a "
+    model_id: Optional[int] = Field(None, ge=1, le=_MAX_ID, description="A done model of the team (POST /v1/models, or one a "
                                                             "study fitted); the service only.")
     model: Optional[Path] = Field(None, description="A .dfsm.npz file (the local dfsm run, or a path under the "
                                                     "server's allowed folders).")
@@ -847,8 +851,8 @@ class DFSMSpec(_Spec):
             return v
         if isinstance(v, bool) or not isinstance(v, int):
             raise ValueError(f"must be an integer (the id of one of the team's models); got {_short(v)}")
-        if v < 1:
-            raise ValueError(f"must be >= 1 (the id of one of the team's models); got {v}")
+        if not 1 <= v <= _MAX_ID:
+            raise ValueError(f"must be an id from 1 to {_MAX_ID} (the id of one of the team's models); got {v}")
         return v
 
     @field_validator("model", mode="before")
@@ -997,6 +1001,14 @@ class ControllerSpec(_Spec):
     dt: OptPosNum = _unit("s", "Controller step; default the load cases' dt", default=None)
     low: Annotated[Literal["fast", "rosco"], _choice(("fast", "rosco"))] = Field(
         "fast", description="Controller at low fidelity: fast (vectorized FastRosco) or rosco (compiled library).")
+
+    @field_validator("dt")
+    @classmethod
+    def _dt_limit(cls, v: Optional[float], info: ValidationInfo) -> Optional[float]:
+        lim = _limits(info).min_dt
+        if v is not None and lim is not None and v < lim:
+            raise ValueError(f"{v:g} s is below the limit of {lim:g} s (server setting DFSM_SPEC_MIN_DT)")
+        return v
 
     @field_validator("template", mode="before")
     @classmethod
@@ -1261,7 +1273,15 @@ class StudySpec(_Spec):
                                   "description": "A study: one controller optimization (kind controller) or one "
                                                  "nested control co-design sweep (kind ccd) at one fidelity."})
 
-    name: Text = Field("study", description="Study name (default: the file's name, or 'study').")
+    name: Text = Field("study", json_schema_extra={"maxLength": 200}, description="Study name, at most 200 characters (default: the "
+                                                            "file's name, or 'study').")
+
+    @field_validator("name")
+    @classmethod
+    def _name_length(cls, v: str) -> str:
+        if len(v) > 200:
+            raise ValueError(f"must be at most 200 characters; got {len(v)}")
+        return v
     kind: Annotated[Literal[KINDS], _choice(KINDS)] = Field(  # type: ignore[valid-type]
         "controller", description="controller (one objective) or ccd (weighted-sum sweep over plant designs).")
     fidelity: Annotated[Literal[STUDY_FIDELITIES], _choice(STUDY_FIDELITIES)] = Field(  # type: ignore[valid-type]

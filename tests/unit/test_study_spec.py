@@ -60,6 +60,7 @@ def with_(path: str, value, base=BASE) -> dict:
                                   r"\(server setting DFSM_SPEC_MAX_DURATION\)"),
     ("load_cases.dt", 1e-9, r"^load_cases\.dt: 1e-09 s is below the limit of 0\.001 s \(server setting "
                             r"DFSM_SPEC_MIN_DT\)"),
+    ("controller", {"dt": 1e-6}, r"^controller\.dt: 1e-06 s is below the limit of 0\.001 s"),
     ("optimizer", {"method": "COBYQA", "single": {"max_evals": 2 ** 70}},
      r"^optimizer\.single\.max_evals: 1180591620717411303424 is above the limit of 5000 .*DFSM_SPEC_MAX_EVALS"),
     ("optimizer", {"trust_region": {"max_iter": 10 ** 9}}, r"^optimizer\.trust_region\.max_iter: 1000000000 is above"),
@@ -223,6 +224,11 @@ def test_fit_options_are_checked_like_post_v1_models():
     with pytest.raises(ValueError, match=r"^fit\.margin: Input should be a valid number"):
         parse_fit_options({"margin": "big"})
     assert parse_fit_options({"margin": 0.01}).margin == 0.01
+
+
+def test_name_fits_the_database_column():
+    with pytest.raises(StudySpecError, match=r"^name: must be at most 200 characters; got 5000$"):
+        StudySpec.from_dict({**BASE, "name": "x" * 5000})
 
 
 def test_build_point_must_be_inside_the_bounds():
