@@ -179,7 +179,8 @@ class FileAccess:
     def refusal(self, value: str) -> str:
         where = (" or a path under one of the folders this server allows (DFSM_SPEC_FILE_ROOTS)" if self.roots
                  else "; this server allows no server paths (DFSM_SPEC_FILE_ROOTS is empty)")
-        return f"{value!r} is not a file this study may use: name a file the team owns by id (dfsm.model_id){where}"
+        return (f"{_short(value, 300)} is not a file this study may use: name a file the team owns by id "
+                f"(dfsm.model_id){where}")
 
     def resolve(self, value: Any, base_dir: Optional[Path]) -> Path:
         """The file a field names (raises ``ValueError`` with the message of the field)."""
@@ -192,8 +193,8 @@ class FileAccess:
             p = Path(text).expanduser()
             if not p.is_absolute() and base_dir is not None:
                 p = base_dir / p
-            if not p.is_file():
-                raise ValueError(f"file {str(p)!r} not found")
+            if not _is_file(p):
+                raise ValueError(f"file {_short(str(p), 300)} not found")
             return p
         p = Path(text)
         candidates = [p] if p.is_absolute() else [root / p for root in self.roots]
@@ -203,15 +204,22 @@ class FileAccess:
             except (OSError, RuntimeError):
                 continue
             if any(real == r or real.is_relative_to(r) for r in self.roots):
-                if real.is_file():
+                if _is_file(real):
                     return real
                 if p.is_absolute():
-                    raise ValueError(f"file {text!r} not found")
+                    raise ValueError(f"file {_short(text, 300)} not found")
         if candidates and not p.is_absolute():
             inside = [c for c in candidates if _inside(c, self.roots)]
             if inside:
-                raise ValueError(f"file {text!r} not found in the allowed folders")
+                raise ValueError(f"file {_short(text, 300)} not found in the allowed folders")
         raise ValueError(self.refusal(text))
+
+
+def _is_file(p: Path) -> bool:
+    try:
+        return p.is_file()
+    except (OSError, ValueError):  # e.g. a name too long
+        return False
 
 
 def _inside(p: Path, roots: Sequence[Path]) -> bool:
@@ -268,9 +276,9 @@ def _num(v: Any, *, positive: bool = False, nonneg: bool = False) -> float:
     return x
 
 
-def _short(v: Any) -> str:
+def _short(v: Any, limit: int = 80) -> str:
     r = repr(v)
-    return r if len(r) <= 80 else r[:60] + f"... ({type(v).__name__} of {len(r)} characters)"
+    return r if len(r) <= limit else r[:limit - 20] + f"... ({type(v).__name__} of {len(r)} characters)"
 
 
 def _int(v: Any, minimum: int = 0) -> int:
@@ -838,8 +846,9 @@ _MAX_ID = 2**31 - 1
 class DFSMSpec(_Spec):
     """The low-fidelity model: a stored model (by id), a model file, or a build on HF runs."""
 
-    model_id: Optional[int] = Field(None, ge=1, le=_MAX_ID, description="A done model of the team (POST /v1/models, or one a "
-                                                            "study fitted); the service only.")
+    model_id: Optional[int] = Field(
+        None, ge=1, le=_MAX_ID,
+        description="A done model of the team (POST /v1/models, or one a study fitted); the service only.")
     model: Optional[Path] = Field(None, description="A .dfsm.npz file (the local dfsm run, or a path under the "
                                                     "server's allowed folders).")
     build: Optional[DFSMBuildSpec] = Field(None, description="Fit on high-fidelity runs (default when no model is "
@@ -1292,8 +1301,8 @@ class StudySpec(_Spec):
                                   "description": "A study: one controller optimization (kind controller) or one "
                                                  "nested control co-design sweep (kind ccd) at one fidelity."})
 
-    name: Text = Field("study", json_schema_extra={"maxLength": 200}, description="Study name, at most 200 characters (default: the "
-                                                            "file's name, or 'study').")
+    name: Text = Field("study", json_schema_extra={"maxLength": 200},
+                       description="Study name, at most 200 characters (default: the file's name, or 'study').")
 
     @field_validator("name")
     @classmethod
@@ -1311,8 +1320,9 @@ class StudySpec(_Spec):
         description="Design variables (a list, or a mapping name -> {lower, upper, x0}); default the four "
                     "controller variables omega_pc, zeta_pc, Fl_Kp, ptfm_freq.")
     objectives: tuple[ObjectiveSpec, ...] = Field(
-        (), json_schema_extra={"default": ["del_t"]}, description="Objectives (names or {name, sense, scale}); default [del_t] (controller) or "
-                        "[del_t, gen_speed_std] (ccd).")
+        (), json_schema_extra={"default": ["del_t"]},
+        description="Objectives (names or {name, sense, scale}); default [del_t] (controller) or "
+                    "[del_t, gen_speed_std] (ccd).")
     constraints: tuple[ConstraintSpec, ...] = Field(
         default_factory=lambda: (ConstraintSpec(name="overspeed_ratio", upper=1.25),),
         json_schema_extra={"default": [{"name": "overspeed_ratio", "upper": 1.25}]},

@@ -327,3 +327,11 @@ def test_env_settings_build_the_limits(monkeypatch):
     assert s.spec_roots() == [Path("/data/decks"), Path("/data/models")]
     with pytest.raises(StudySpecError, match=r"^load_cases\.seeds: 4 seeds per mean wind is above the limit of 3"):
         StudySpec.from_dict(with_("load_cases.seeds", 4), limits=s.spec_limits())
+
+
+def test_file_messages_do_not_echo_large_inputs(tmp_path):
+    for files in (FileAccess(), FileAccess.restricted([tmp_path]), FileAccess.restricted([])):
+        for value in (str(tmp_path / ("x" * 5000)), "y" * 5000):
+            with pytest.raises(StudySpecError) as exc:
+                StudySpec.from_dict(with_("controller", {"template": value}), files=files)
+            assert len(str(exc.value)) < 500 and "characters)" in str(exc.value), str(exc.value)[:200]
