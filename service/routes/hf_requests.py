@@ -24,15 +24,16 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Optional
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from sqlalchemy.orm import Session
 
 from .. import hf_requests as svc
+from .. import idempotency as idem
 from ..artifacts import ArtifactStore
 from ..db import repository as repo
-from ..deps import ArtifactsDep, CurrentTeam, PaginationDep, SessionDep, SettingsDep
+from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..uploads import multipart_files_body
 from ..schemas.hf_requests import HFRequestPublic, HFRequestsPublic
@@ -60,7 +61,7 @@ def _page(session: Session, store: ArtifactStore, rows: list, count: int) -> HFR
 @router.get("/hf-requests", response_model=HFRequestsPublic)
 def list_hf_requests(team: CurrentTeam, session: SessionDep, store: ArtifactsDep, page: PaginationDep,
                      status_: StatusQuery = None,
-                     study_id: Annotated[Optional[int], Query(description="Only this study's.")] = None,
+                     study_id: Annotated[Optional[int], Query(ge=1, le=INT32_MAX, description="Only this study's.")] = None,
                      ) -> HFRequestsPublic:
     """The team's HF requests by id (``?status=pending``: the ones waiting for results)."""
     rows, count = repo.list_team_hf_requests(session, team.id, status=status_, study_id=study_id,
@@ -70,7 +71,7 @@ def list_hf_requests(team: CurrentTeam, session: SessionDep, store: ArtifactsDep
 
 @router.get("/studies/{study_id}/hf-requests", response_model=HFRequestsPublic,
             responses={404: {"model": ErrorPublic, "description": "`Study not found`."}})
-def list_study_hf_requests(study_id: int, team: CurrentTeam, session: SessionDep, store: ArtifactsDep,
+def list_study_hf_requests(study_id: IdPath, team: CurrentTeam, session: SessionDep, store: ArtifactsDep,
                            page: PaginationDep, status_: StatusQuery = None) -> HFRequestsPublic:
     """One study's HF requests by id."""
     rows, count = repo.list_team_hf_requests(session, team.id, status=status_, study_id=study_id,
@@ -79,14 +80,14 @@ def list_study_hf_requests(study_id: int, team: CurrentTeam, session: SessionDep
 
 
 @router.get("/hf-requests/{request_id}", response_model=HFRequestPublic, responses=_NOT_FOUND)
-def read_hf_request(request_id: int, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> HFRequestPublic:
+def read_hf_request(request_id: IdPath, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> HFRequestPublic:
     """One HF request: the design point, per case the file to send back, the channels it must hold."""
     return svc.to_public(session, repo.get_hf_request(session, request_id, team_id=team.id), store)
 
 
 @router.get("/hf-requests/{request_id}/bundle", response_class=FileResponse, responses={
     **_NOT_FOUND, 200: {"content": {"application/zip": {}}, "description": "The bundle (.zip)."}})
-def download_bundle(request_id: int, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> FileResponse:
+def download_bundle(request_id: IdPath, team: CurrentTeam, session: SessionDep, store: ArtifactsDep) -> FileResponse:
     """The request's bundle: ``manifest.json``, ``README.txt``, ``DISCON.IN``, the wind/wave inputs
     (or case decks) per case. Streamed from the artifact folder."""
     req = repo.get_hf_request(session, request_id, team_id=team.id)
@@ -96,14 +97,38 @@ def download_bundle(request_id: int, team: CurrentTeam, session: SessionDep, sto
                         filename=f"hf_request_{req.id}.zip")
 
 
-def _precheck(session: Session, team_id: int, request_id: int) -> None:
-    svc.check_pending(session, team_id, request_id)
+def _precheck(session: Session, team_id: int, request_id: int, key: Optional[str]) -> bool:
+    """404 / 409 before the (long) upload; True when ``key`` was used before (a retry: the
+    answer is decided once the body is read)."""
+    repo.get_hf_request(session, request_id, team_id=team_id)
+    used = bool(key) and idem.exists(session, team_id, "hf_results", key)
+    if not used:
+        svc.check_pending(session, team_id, request_id)
     session.rollback()  # end the read transaction before the (long) upload
+    return used
 
 
-def _ingest(session: Session, store: ArtifactStore, team_id: int, request_id: int, parsed: ParsedUpload):
+def _digest(request_id: int, parsed: ParsedUpload) -> str:
+    return idem.request_hash({"request_id": int(request_id),
+                              "fields": {k: list(v) for k, v in sorted(parsed.fields.items())},
+                              "files": [[f.field_name, f.filename, f.sha256] for f in parsed.files]})
+
+
+def _ingest(session: Session, store: ArtifactStore, team_id: int, request_id: int, parsed: ParsedUpload,
+            key: Optional[str] = None, response: Optional[Response] = None):
+    digest = _digest(request_id, parsed) if key else None
+    if key:
+        first = idem.lookup(session, team_id, "hf_results", key, digest)
+        if first is not None:
+            response.headers[idem.REPLAYED_HEADER] = "true"
+            return svc.to_public(session, repo.get_hf_request(session, first, team_id=team_id), store), []
+
+    def remember(s: Session, rid: int) -> None:
+        if key and not idem.remember(s, team_id, "hf_results", key, digest, rid):
+            raise repo.Conflict(f"{idem.HEADER}: a concurrent request with this key answered HF request {rid}")
+
     try:
-        req, targets = svc.ingest_results(session, store, team_id, request_id, parsed)
+        req, targets = svc.ingest_results(session, store, team_id, request_id, parsed, before_commit=remember)
     except UploadError as exc:
         raise HTTPException(status_code=exc.status_code, detail=exc.detail) from None
     return svc.to_public(session, req, store), targets
@@ -112,17 +137,20 @@ def _ingest(session: Session, store: ArtifactStore, team_id: int, request_id: in
 @router.post("/hf-requests/{request_id}/results", response_model=HFRequestPublic, openapi_extra=_UPLOAD_BODY,
              responses={**_NOT_FOUND, 409: {"model": ErrorPublic, "description": "Already answered."},
                         413: {"model": ErrorPublic}, 415: {"model": ErrorPublic}, 422: {"model": ErrorPublic}})
-async def upload_results(request_id: int, request: Request, team: CurrentTeam, session: SessionDep,
-                         store: ArtifactsDep, settings: SettingsDep, dispatcher: DispatcherDep) -> HFRequestPublic:
-    """Answer an HF request with its OpenFAST outputs (one per case); the study then resumes."""
-    await run_in_threadpool(_precheck, session, team.id, request_id)  # 404 / 409 before reading the body
+async def upload_results(request_id: IdPath, request: Request, team: CurrentTeam, session: SessionDep,
+                         store: ArtifactsDep, settings: SettingsDep, dispatcher: DispatcherDep, response: Response,
+                         idempotency_key: idem.IdempotencyKeyHeader = None) -> HFRequestPublic:
+    """Answer an HF request with its OpenFAST outputs (one per case); the study then resumes.
+    With an ``Idempotency-Key``, a retry of the same upload returns the request (not a 409)."""
+    key = idem.check_key(idempotency_key)
+    await run_in_threadpool(_precheck, session, team.id, request_id, key)  # 404 / 409 before reading the body
     with store.staging() as folder:
         try:
             parsed = await parse_upload(request, folder, settings.max_upload_bytes)
         except UploadError as exc:
             raise HTTPException(status_code=exc.status_code, detail=exc.detail) from None
-        public, targets = await run_in_threadpool(_ingest, session, store, team.id, request_id, parsed)
+        public, targets = await run_in_threadpool(_ingest, session, store, team.id, request_id, parsed, key,
+                                                  response)
     for sid in targets:  # after the commit
         dispatcher.advance(sid)
     return public
-

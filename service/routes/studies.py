@@ -21,10 +21,12 @@ from fastapi.security import HTTPAuthorizationCredentials
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from .. import idempotency as idem
 from .. import studies_service as svc
 from ..db import repository as repo
 from ..db.models import Evaluation, Team
-from ..deps import ArtifactsDep, CurrentTeam, Pagination, SessionDep, SettingsDep, _bearer, current_team
+from ..deps import (INT32_MAX, ArtifactsDep, CurrentTeam, IdPath, Pagination, SessionDep, SettingsDep, _bearer,
+                    current_team)
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import (
     IterationPublic,
@@ -75,7 +77,7 @@ async def team_read(request: Request, credentials: Optional[HTTPAuthorizationCre
 
 
 async def read_page(
-    offset: Annotated[int, Query(ge=0, description="Rows to skip.")] = 0,
+    offset: Annotated[int, Query(ge=0, le=INT32_MAX, description="Rows to skip.")] = 0,
     limit: Annotated[int, Query(ge=1, le=repo.MAX_PAGE, description="Rows to return (at most 1000).")] = 100,
 ) -> Pagination:
     """:func:`service.deps.pagination` (the same parameters) as a coroutine: no thread hop."""
@@ -126,16 +128,33 @@ DispatcherDep = Annotated[Any, Depends(get_dispatcher)]
              responses={422: {"model": ErrorPublic, "description": "Invalid specification; the detail starts with "
                                                                    "the path of the field."}})
 def submit_study(body: StudyCreate, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep,
-                 artifacts: ArtifactsDep, settings: SettingsDep, response: Response) -> StudyPublic:
+                 artifacts: ArtifactsDep, settings: SettingsDep, response: Response,
+                 idempotency_key: idem.IdempotencyKeyHeader = None) -> StudyPublic:
     """Submit a study; it is queued at once and runs in the background (poll it).
     ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``). Other
     file fields must be under the server's allowed folders (``DFSM_SPEC_FILE_ROOTS``, none by
     default); the work a spec asks for is bounded (``DFSM_SPEC_MAX_*``: 422 naming the field and
-    the limit)."""
+    the limit). With an ``Idempotency-Key``, a retry returns the first study
+    (``Idempotent-Replayed: true``)."""
+    key = idem.check_key(idempotency_key)
+    digest = idem.request_hash(body.model_dump(mode="json")) if key else None
+    if key:
+        first = idem.lookup(session, team.id, "studies", key, digest)
+        if first is not None:
+            return _replayed(response, repo.get_study(session, first, team_id=team.id, with_state=False))
     study = svc.submit_study(session, team.id, body.spec, name=body.name, artifacts=artifacts, settings=settings)
+    if key and not idem.remember(session, team.id, "studies", key, digest, study.id):
+        first = idem.lookup(session, team.id, "studies", key, digest)  # a concurrent retry won
+        return _replayed(response, repo.get_study(session, first, team_id=team.id, with_state=False))
     session.commit()
     svc.kick(dispatcher, study.id)  # only after the commit
     response.headers["Location"] = f"/v1/studies/{study.id}"
+    return StudyPublic.model_validate(study)
+
+
+def _replayed(response: Response, study) -> StudyPublic:
+    response.headers["Location"] = f"/v1/studies/{study.id}"
+    response.headers[idem.REPLAYED_HEADER] = "true"
     return StudyPublic.model_validate(study)
 
 
@@ -152,7 +171,7 @@ async def list_studies(request: Request, credentials: BearerCredentials, page: R
 
 
 @router.get("/{study_id}", response_model=StudyPublic, responses=_NOT_FOUND)
-async def read_study(study_id: int, request: Request, credentials: BearerCredentials) -> StudyPublic:
+async def read_study(study_id: IdPath, request: Request, credentials: BearerCredentials) -> StudyPublic:
     """One of the team's studies with its progress."""
     def read(session: Session, team: Team) -> StudyPublic:
         return StudyPublic.model_validate(repo.get_study(session, study_id, team_id=team.id, with_state=False))
@@ -161,17 +180,21 @@ async def read_study(study_id: int, request: Request, credentials: BearerCredent
 
 
 @router.post("/{study_id}/cancel", response_model=StudyPublic, responses=_NOT_FOUND)
-def cancel_study(study_id: int, team: CurrentTeam, session: SessionDep) -> StudyPublic:
-    """Cancel a study (cooperative: running work finishes its step, nothing new starts).
-    A finished study keeps its status."""
+def cancel_study(study_id: IdPath, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep) -> StudyPublic:
+    """Cancel a study: nothing new starts, and its running LF/HF work stops within a few seconds
+    (the workers poll for it; a running HF row goes back to pending). A finished study keeps its
+    status. A study of the team held back by the team's limit of running studies may start."""
     study = svc.cancel_study(session, team.id, study_id)
     session.commit()
-    return StudyPublic.model_validate(study)
+    public = StudyPublic.model_validate(study)
+    for sid in svc.held_studies(session, team.id):
+        svc.kick(dispatcher, sid)
+    return public
 
 
 @router.post("/{study_id}/resume", response_model=StudyPublic,
              responses={**_NOT_FOUND, 409: {"model": ErrorPublic, "description": "Not cancelled or failed."}})
-def resume_study(study_id: int, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep) -> StudyPublic:
+def resume_study(study_id: IdPath, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep) -> StudyPublic:
     """Resume a cancelled or failed study from its last saved optimizer state."""
     study = svc.resume_study(session, team.id, study_id)
     session.commit()
@@ -180,9 +203,8 @@ def resume_study(study_id: int, team: CurrentTeam, session: SessionDep, dispatch
 
 
 @router.get("/{study_id}/iterations", response_model=IterationsPublic, responses=_NOT_FOUND)
-async def list_iterations(study_id: int, request: Request, credentials: BearerCredentials, page: ReadPage,
-                          after: Annotated[Optional[int], Query(ge=-1, description="Only iterations with index > "
-                                                                                   "after.")] = None,
+async def list_iterations(study_id: IdPath, request: Request, credentials: BearerCredentials, page: ReadPage,
+                          after: Annotated[Optional[int], Query(ge=-1, le=INT32_MAX, description="Only iterations with index > after.")] = None,
                           ) -> IterationsPublic:
     """The study's iterations by index (poll with ``?after=<last index>``)."""
     def read(session: Session, team: Team) -> IterationsPublic:
@@ -194,9 +216,8 @@ async def list_iterations(study_id: int, request: Request, credentials: BearerCr
 
 
 @router.get("/{study_id}/evaluations", response_model=StudyEvaluationsPublic, responses=_NOT_FOUND)
-async def list_study_evaluations(study_id: int, request: Request, credentials: BearerCredentials, page: ReadPage,
-                                 after: Annotated[Optional[int], Query(ge=0, description="Only evaluations with seq "
-                                                                                         "> after.")] = None,
+async def list_study_evaluations(study_id: IdPath, request: Request, credentials: BearerCredentials, page: ReadPage,
+                                 after: Annotated[Optional[int], Query(ge=0, le=INT32_MAX, description="Only evaluations with seq > after.")] = None,
                                  ) -> StudyEvaluationsPublic:
     """Every evaluation the study used, cached ones included, in the order it used them
     (``seq``; poll with ``?after=<last seq>``)."""
@@ -217,7 +238,7 @@ async def list_study_evaluations(study_id: int, request: Request, credentials: B
 @router.get("/{study_id}/optimum", response_model=OptimumPublic,
             responses={404: {"model": ErrorPublic, "description": "`Study not found`, or no optimum yet (the detail "
                                                                   "says why)."}})
-async def read_optimum(study_id: int, request: Request, credentials: BearerCredentials) -> OptimumPublic:
+async def read_optimum(study_id: IdPath, request: Request, credentials: BearerCredentials) -> OptimumPublic:
     """The optimum of a finished study (404 until it is done)."""
     def read(session: Session, team: Team) -> OptimumPublic:
         study = repo.get_study(session, study_id, team_id=team.id, with_state=False)
@@ -228,7 +249,7 @@ async def read_optimum(study_id: int, request: Request, credentials: BearerCrede
 
 
 @router.get("/{study_id}/pareto", response_model=ParetoPublic, responses=_NOT_FOUND)
-async def read_pareto(study_id: int, request: Request, credentials: BearerCredentials) -> ParetoPublic:
+async def read_pareto(study_id: IdPath, request: Request, credentials: BearerCredentials) -> ParetoPublic:
     """The Pareto front of a multi-objective study (empty for a single-objective one)."""
     def read(session: Session, team: Team) -> ParetoPublic:
         rows = repo.list_pareto_points(session, study_id, team_id=team.id)
