@@ -36,10 +36,13 @@ Specification (YAML; every section but ``variables`` optional, defaults shown)::
       waves: {hs: 2.0, tp: 9.0, gamma: 3.3}
       weibull: {k: 2.0, mean: 10.0}
       seed_aggregate: mean      # mean | max over the seeds of a mean wind
+      wind: {field: uniform}    # uniform (hub-height series) | turbsim (full field, made once per case):
+                                #   {field: turbsim, turbulence_model: NTM, shear_exponent: 0.14, grid_points: 21}
     hf: {backend: reference, plant: {column_spacing: 51.75}}
                                 # reference (built-in stand-in plant) | openfast | external:
                                 #   backend: openfast, deck: IEA15.fst   # required: template deck
-                                #     executable: openfast, time_limit_s: 7200, version: null
+                                #     executable: openfast, time_limit_s: 7200, version: null,
+                                #     initial_conditions: null   # or iea15 (ElastoDyn states near the operating point)
                                 #   backend: external, deck: null, version: recorded
                                 # (openfast/external: no plant parameters, no plant variables,
                                 # no kind ccd: the deck is the plant)

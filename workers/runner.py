@@ -588,8 +588,9 @@ def _publish_hf_requests(ctx: Context, s: Session, study_id: int, team_id: int, 
         req = repo.create_hf_request(s, study_id, ids)
         with tempfile.TemporaryDirectory(prefix="hf-request-") as tmp:
             try:
-                bundle = plan.write_hf_request(point, [rows[i].load_case for i in ids],
-                                               [rows[i].content_key for i in ids], tmp, request_id=str(req.id))
+                with team_fields(ctx, team_id):  # TurbSim cases ship the team's field
+                    bundle = plan.write_hf_request(point, [rows[i].load_case for i in ids],
+                                                   [rows[i].content_key for i in ids], tmp, request_id=str(req.id))
             except ValueError as exc:  # the point cannot be tuned, the deck cannot be rewritten: its rows fail
                 s.delete(req)
                 s.flush()
@@ -770,7 +771,8 @@ def run_lofi(ctx: Context, study_id: int, seq: int) -> str:
         return "stale request"
     stop = PollingCheck(lambda: not _holds(ctx, study_id, me), ctx.config.cancel_poll_s)
     try:
-        with _Heartbeat(ctx, _heartbeat_claim(study_id, me), f"study {study_id} LF work {seq}"), cancel_scope(stop):
+        with _Heartbeat(ctx, _heartbeat_claim(study_id, me), f"study {study_id} LF work {seq}"), cancel_scope(stop), \
+                team_fields(ctx, snap.team_id):
             _fault("lofi", study_id=study_id, kind=pend["kind"])
             if pend["kind"] == "fit":
                 reply = {"seq": seq, "model": _fit(ctx, study_id, snap, env)}
@@ -900,6 +902,16 @@ def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping) ->
 
 
 # ----------------------------------------------------------------------------- hifi
+def team_fields(ctx: Context, team_id: int):
+    """The team's TurbSim field store for the block (``<artifacts>/turbsim/team-<id>/``):
+    every study of a team shares its fields (made once per load case and TurbSim version)."""
+    from dfsm_core import turbsim
+
+    if ctx.artifacts is None:
+        return contextlib.nullcontext(turbsim.current_store())
+    return turbsim.use_store(turbsim.FieldStore(ctx.artifacts.root / "turbsim" / f"team-{int(team_id)}"))
+
+
 def _hf_unwanted(ctx: Context, evaluation_id: int, study_id: int) -> bool:
     """True when no unfinished study wants the row any more: its study finished or was
     cancelled, and no other study of the team waits on it (the HF cache is shared)."""
@@ -971,7 +983,7 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
                 with contextlib.ExitStack() as stack:
                     workdir = _staging_folder(ctx, stack, evaluation_id)
                     try:
-                        with cancel_scope(stop):
+                        with cancel_scope(stop), team_fields(ctx, team_id):
                             result = plan.run_hf_case(point, load_case, workdir=str(workdir))
                     except Exception as exc:  # noqa: BLE001 - a simulation error fails this row alone
                         if type(exc).__name__ in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
@@ -1008,7 +1020,8 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
             raise
         with session_scope(ctx.sessions) as s:
             if result.failed:
-                repo.put_evaluation_result(s, evaluation_id, _EV_FAILED, reason=result.reason, artifacts=artifacts)
+                reason = (result.reason or "failed").replace("\x00", "")  # PostgreSQL text holds no NUL
+                repo.put_evaluation_result(s, evaluation_id, _EV_FAILED, reason=reason, artifacts=artifacts)
             else:
                 repo.put_evaluation_result(s, evaluation_id, _EV_DONE, metrics=result.metrics, artifacts=artifacts)
         outcome = "failed" if result.failed else "done"

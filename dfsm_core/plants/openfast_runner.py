@@ -76,7 +76,6 @@ import re
 import shutil
 import signal
 import subprocess
-import sys
 import time as _time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -104,6 +103,7 @@ __all__ = [
     "find_openfast",
     "openfast_version",
     "run_openfast",
+    "run_process",
 ]
 
 log = logging.getLogger(__name__)
@@ -1075,8 +1075,14 @@ def _tail(path: Path, n: int) -> str:
         data = path.read_bytes()
     except OSError:
         return "(no log)"
-    lines = data.decode("latin-1").splitlines()
+    text = _CONTROL.sub("", data.decode("latin-1"))  # NUL, bell...: OpenFAST's console output has them
+    lines = [_SPACES.sub("   ", ln.rstrip()) for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln.strip()] or lines
     return "\n".join(lines[-n:]) if lines else "(empty log)"
+
+
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
+_SPACES = re.compile(r" {4,}")
 
 
 def _find_case_dir(fst: Path) -> Path | None:
@@ -1134,6 +1140,46 @@ def _wait(proc: subprocess.Popen, time_limit_s: float, stop: Callable[[], bool] 
             return proc.wait(timeout=min(0.5, left))
         except subprocess.TimeoutExpired:
             checkpoint(stop, "the OpenFAST run")
+
+
+def run_process(argv: list[str], cwd: str | os.PathLike, log_path: str | os.PathLike, time_limit_s: float, *,
+                env: Mapping[str, str] | None = None,
+                should_stop: Callable[[], bool] | None = None) -> tuple[int | None, float, bool]:
+    """Start ``argv`` in ``cwd`` (console output to ``log_path``) and wait at most ``time_limit_s``.
+
+    The one place where OpenFAST and TurbSim processes are started and waited for. The
+    process runs in its own session; its whole process group is killed on the time limit,
+    when ``should_stop`` (else the current cancellation check) says stop
+    (:class:`~dfsm_core.cancel.Cancelled` is raised), or when the caller is interrupted (a task's time limit, Ctrl-C).
+
+    Returns
+    -------
+    returncode : int or None
+        Exit status (None when killed on the time limit).
+    wall_s : float
+        Wall time [s].
+    timed_out : bool
+
+    Raises
+    ------
+    OSError
+        The process cannot be started.
+    """
+    t0 = _time.perf_counter()
+    with open(log_path, "wb") as log_fh:
+        proc = subprocess.Popen(list(argv), cwd=cwd, stdout=log_fh, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=dict(env) if env is not None else None,
+                                start_new_session=True)
+        stop = current_check(should_stop)
+        try:
+            rc = _wait(proc, time_limit_s, stop)
+        except subprocess.TimeoutExpired:
+            _kill_group(proc)
+            return None, _time.perf_counter() - t0, True
+        except BaseException:  # cancelled, or the caller interrupted: never leave it running
+            _kill_group(proc)
+            raise
+    return rc, _time.perf_counter() - t0, False
 
 
 def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | None = None,
@@ -1205,32 +1251,21 @@ def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | No
         if p.exists():
             p.unlink()
     log_path = fst.with_suffix(".log")
-    t0 = _time.perf_counter()
-    with open(log_path, "wb") as log_fh:
-        try:
-            proc = subprocess.Popen([str(exe), fst.name], cwd=fst.parent, stdout=log_fh,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    env=dict(env) if env is not None else None, start_new_session=True)
-        except OSError as exc:
-            raise OpenFASTError(f"{fst}: cannot start OpenFAST {exe} ({exc.strerror})", fst=str(fst)) from None
-        stop = current_check(should_stop)
-        try:
-            rc = _wait(proc, time_limit_s, stop)
-        except Cancelled:
-            _kill_group(proc)
-            _update_marker(case_dir, status="failed", error="cancelled")
-            raise
-        except BaseException:  # the time limit, or the caller interrupted (a task's time limit, Ctrl-C)
-            _kill_group(proc)
-            if not isinstance(sys.exc_info()[1], subprocess.TimeoutExpired):
-                raise
-            tail = _tail(log_path, log_lines)
-            _update_marker(case_dir, status="failed", error=f"time limit {time_limit_s:g} s")
-            raise OpenFASTTimeout(
-                f"{fst}: OpenFAST did not finish within {time_limit_s:g} s and was killed; "
-                f"case files kept; last lines of {log_path.name}:\n{tail}",
-                fst=str(fst), log_tail=tail, returncode=None) from None
-    wall = _time.perf_counter() - t0
+    try:
+        rc, wall, timed_out = run_process([str(exe), fst.name], fst.parent, log_path, time_limit_s, env=env,
+                                          should_stop=should_stop)
+    except OSError as exc:
+        raise OpenFASTError(f"{fst}: cannot start OpenFAST {exe} ({exc.strerror})", fst=str(fst)) from None
+    except Cancelled:
+        _update_marker(case_dir, status="failed", error="cancelled")
+        raise
+    if timed_out:
+        tail = _tail(log_path, log_lines)
+        _update_marker(case_dir, status="failed", error=f"time limit {time_limit_s:g} s")
+        raise OpenFASTTimeout(
+            f"{fst}: OpenFAST did not finish within {time_limit_s:g} s and was killed; "
+            f"case files kept; last lines of {log_path.name}:\n{tail}",
+            fst=str(fst), log_tail=tail, returncode=None)
 
     def fail(msg: str, rc_: int | None = rc) -> OpenFASTError:
         tail = _tail(log_path, log_lines)
