@@ -9,7 +9,25 @@ from scipy.interpolate import RegularGridInterpolator
 
 from ._validation import DataError
 
-__all__ = ["RotorPerformance", "TurbineParams", "read_rotor_performance"]
+__all__ = ["RotorPerformance", "TurbineParams", "read_rotor_performance", "DATA_DIR",
+           "default_discon_path", "default_rotor_table_path"]
+
+#: The default turbine shipped with the package (IEA-15-240-RWT on the VolturnUS-S; see
+#: ``data/PROVENANCE.md``): ROSCO parameter file and rotor performance table.
+DATA_DIR = Path(__file__).resolve().parent / "data"
+
+
+def default_discon_path() -> Path:
+    """The package's ROSCO parameter file of the default turbine (``dfsm_core/data/DISCON.IN``).
+
+    Its ``PerfFileName`` names the rotor table beside it (:func:`default_rotor_table_path`).
+    """
+    return DATA_DIR / "DISCON.IN"
+
+
+def default_rotor_table_path() -> Path:
+    """The package's rotor performance table of the default turbine (``Cp_Ct_Cq.IEA15MW.txt``)."""
+    return DATA_DIR / "Cp_Ct_Cq.IEA15MW.txt"
 
 
 @dataclass

@@ -233,26 +233,11 @@ class CaseEvaluation:
 
 
 def default_discon_path() -> Path:
-    """The ROSCO template ``openfast/DISCON.IN`` of the shared reference data.
+    """The ROSCO template of the default turbine shipped with the package
+    (``dfsm_core/data/DISCON.IN``; see :func:`dfsm_core.turbine.default_discon_path`)."""
+    from ..turbine import default_discon_path as _default
 
-    Looked for in ``$DFSM_SHARED_DATA/openfast/`` and ``../shared/data/openfast/`` beside the
-    project.
-
-    Raises
-    ------
-    EvaluatorError
-        When neither exists.
-    """
-    cands = []
-    env = os.environ.get("DFSM_SHARED_DATA")
-    if env:
-        cands.append(Path(env) / "openfast" / "DISCON.IN")
-    cands.append(Path(__file__).resolve().parents[3] / "shared" / "data" / "openfast" / "DISCON.IN")
-    for c in cands:
-        if c.is_file():
-            return c
-    raise EvaluatorError("template: no ROSCO DISCON.IN found (looked in "
-                         + ", ".join(str(c) for c in cands) + "); give the template path")
+    return _default()
 
 
 def _rosco_version() -> str:

@@ -315,20 +315,6 @@ def _tuned(template, controller: Mapping[str, Any]):
     return tuned_discon(template, controller)
 
 
-def _find_shared_discon() -> Path | None:
-    """The reference data set's DISCON.IN ($DFSM_SHARED_DATA or ../shared/data), if present."""
-    roots = []
-    env = os.environ.get("DFSM_SHARED_DATA")
-    if env:
-        roots.append(Path(env))
-    roots.append(Path(__file__).resolve().parents[3] / "shared" / "data")
-    for r in roots:
-        p = r / "openfast" / "DISCON.IN"
-        if p.is_file():
-            return p
-    return None
-
-
 # --------------------------------------------------------------------------- reference
 class ReferenceBackend:
     """The built-in reference plant with the real ROSCO controller, one load case per call.
@@ -341,7 +327,7 @@ class ReferenceBackend:
     ----------
     discon_template : str, Path or DisconFile, optional
         Controller parameter file the design point is applied to (default: the reference
-        data set's ``openfast/DISCON.IN`` when it can be found).
+        package's default turbine, ``dfsm_core/data/DISCON.IN``).
     rosco_lib : str or Path, optional
         Compiled ROSCO library (default: the ``rosco`` wheel's).
     dt : float, optional
@@ -358,12 +344,9 @@ class ReferenceBackend:
     def __init__(self, discon_template=None, rosco_lib=None, dt: float | None = None,
                  signals: Iterable[str] | None = None, write_output: bool = True) -> None:
         if discon_template is None:
-            discon_template = _find_shared_discon()
-            if discon_template is None:
-                raise DFSMError(
-                    "reference backend: no discon_template given and the reference data set's "
-                    "openfast/DISCON.IN was not found (set DFSM_SHARED_DATA or pass discon_template)"
-                )
+            from ..turbine import default_discon_path
+
+            discon_template = default_discon_path()
         self.discon_template = _load_discon(discon_template)
         self.rosco_lib = rosco_lib
         self.dt = None if dt is None else float(dt)

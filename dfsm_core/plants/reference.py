@@ -100,11 +100,8 @@ steady schedule has no peak shaving (the real controller's mean pitch near rated
 """
 from __future__ import annotations
 
-import importlib.util
 import math
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Mapping
 
 import numpy as np
@@ -299,45 +296,14 @@ class _Work:
     """Buffers of the RK4 loop (one per batch size)."""
 
 
-def _candidate_table_paths() -> list[Path]:
-    name = "Cp_Ct_Cq.IEA15MW.txt"
-    here = Path(__file__).resolve()
-    out = [here.parents[1] / "data" / name]
-    env = os.environ.get("DFSM_SHARED_DATA")
-    roots = [Path(env)] if env else []
-    roots.append(here.parents[3] / "shared" / "data")
-    for r in roots:
-        out += [r / "openfast" / name, r / "rosco-tuning" / name, r / "openfast-deck" / "IEA-15-240-RWT" / name]
-    try:
-        spec = importlib.util.find_spec("rosco")
-    except (ImportError, ValueError):
-        spec = None
-    if spec is not None and spec.origin:
-        site = Path(spec.origin).resolve().parents[1]
-        out.append(site / "Examples" / "Test_Cases" / "IEA-15-240-RWT" / "IEA-15-240-RWT" / name)
-    return out
-
-
 def default_rotor_performance() -> RotorPerformance:
-    """Load the IEA-15 rotor performance table (``Cp_Ct_Cq.IEA15MW.txt``).
+    """The IEA-15 rotor performance table shipped with the package (``dfsm_core/data/``).
 
-    Looked for in ``dfsm_core/data/``, ``$DFSM_SHARED_DATA/{openfast,rosco-tuning}/``,
-    ``../shared/data/...`` beside the project, and the ``rosco`` wheel's examples.
-
-    Raises
-    ------
-    FileNotFoundError
-        If no copy is found; pass ``rotor=`` to :class:`ReferencePlant` instead.
+    Pass ``rotor=read_rotor_performance(path)`` to :class:`ReferencePlant` for another table.
     """
-    cands = _candidate_table_paths()
-    for p in cands:
-        if p.is_file():
-            return read_rotor_performance(p)
-    raise FileNotFoundError(
-        "rotor: no rotor performance table Cp_Ct_Cq.IEA15MW.txt found (looked in "
-        + ", ".join(str(p) for p in cands)
-        + "); pass rotor=read_rotor_performance(path)"
-    )
+    from ..turbine import default_rotor_table_path
+
+    return read_rotor_performance(default_rotor_table_path())
 
 
 class _Model:
