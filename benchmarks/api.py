@@ -19,7 +19,7 @@ the study and every client made two warm-up requests:
 
 1. **polls and submits**: every client polls every ``--poll-interval`` seconds (default
    0.25 s, from a random phase), alternately ``GET /v1/studies/{id}`` and
-   ``GET /v1/studies/{id}/iterations?after=<last index seen>``, ``--polls`` times, and at one
+   ``GET /v1/studies/{id}/iterations?after=<last seq seen>``, ``--polls`` times, and at one
    random slot in the middle submits a small study instead (``POST /v1/studies``). Latency
    is measured from the *scheduled* send time (a late answer delays the next request and
    that delay is counted: no coordinated omission). These are the headline figures.
@@ -148,7 +148,7 @@ async def _paced_client(conn: Connection, sid: int, polls: int, interval: float,
                         submit_slot: int, name: str) -> tuple[list[float], list[float]]:
     """Poll every ``interval`` s from ``t0``; the request of slot ``submit_slot`` is a submit."""
     poll, submit = [], []
-    last_index = -1
+    last_index = 0
     n_poll = 0
     for k in range(polls + 1):
         scheduled = t0 + k * interval
@@ -164,7 +164,7 @@ async def _paced_client(conn: Connection, sid: int, polls: int, interval: float,
         else:
             page = await _checked(conn, "GET", f"/v1/studies/{sid}/iterations?after={last_index}")
             if page["data"]:
-                last_index = page["data"][-1]["index"]
+                last_index = page["data"][-1]["seq"]
         n_poll += 1
         poll.append((time.perf_counter() - scheduled) * 1e3)
     return poll, submit

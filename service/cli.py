@@ -13,11 +13,15 @@ from typing import List, Optional
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.markup import escape
 from rich.table import Table
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(rich_markup_mode=None, add_completion=False, no_args_is_help=True,
                   help="DFSM multi-fidelity optimization: fit surrogates of floating wind turbines.")
 err = Console(stderr=True)
+
+#: ``dfsm simulate`` refuses mean winds further than this outside the model's bins [m/s].
+SIMULATE_WIND_MARGIN = 1.0
 out = Console(width=None if sys.stdout.isatty() else 160)
 
 
@@ -51,7 +55,9 @@ def fit(
     transient: Optional[float] = typer.Option(None, help="Seconds dropped at the start of every run [default 100]."),
     dt: Optional[float] = typer.Option(None, help="Common sample step [s] [default 0.05]."),
     margin: Optional[float] = typer.Option(None, help="Stability margin: every eigenvalue real part <= -margin [1/s]."),
-    no_refine: bool = typer.Option(False, "--no-refine", help="Skip the simulation-error refinement."),
+    refine: Optional[bool] = typer.Option(None, "--refine/--no-refine",
+                                          help="Run (or skip) the simulation-error refinement (Levenberg-Marquardt "
+                                               "on 30 s predictions) [default: the spec's refine, off]."),
     as_json: bool = typer.Option(False, "--json", help="Print the fit report as one JSON object."),
 ) -> None:
     """Fit a stable LPV DFSM to time series and write it to one file."""
@@ -66,8 +72,8 @@ def fit(
     for key, val in (("transient", transient), ("dt", dt), ("margin", margin)):
         if val is not None:
             fields[key] = val
-    if no_refine:
-        fields["refine"] = False
+    if refine is not None:
+        fields["refine"] = refine
     try:
         spec = FitSpec.from_dict(fields)
         if winds[wind] is not None:
@@ -97,10 +103,10 @@ def fit(
     if as_json:
         print(json.dumps({"model": str(output), "fingerprint": model.fingerprint(), **model.report}))
         return
-    table = Table(title=f"DFSM fit report: {len(runs)} runs -> {output}")
+    table = Table(title=escape(f"DFSM fit report: {len(runs)} runs -> {output}"))
     for col in ("bin [m/s]", "runs", "LS max Re", "repaired", "max Re [1/s]", "NRMSE xdot", "NRMSE y",
                 "sim NRMSE", "modes [Hz] (zeta)", "solve [s]"):
-        table.add_column(col, justify="right")
+        table.add_column(escape(col), justify="right")
     for b in model.report["bins"]:
         md = b["modes"]
         osc = [(f, z) for (re, im), f, z in zip(md["eigenvalues"], md["frequency_hz"], md["damping"]) if im > 0]
@@ -161,10 +167,10 @@ def validate(
     if as_json:
         print(json.dumps(result))
         return
-    table = Table(title=f"closed-loop validation of {model_path.name} with {controller}")
+    table = Table(title=escape(f"closed-loop validation of {model_path.name} with {controller}"))
     for col in ("run", "failed", "pitch rms [deg]", "gen speed rms [rpm]", "power std ratio",
                 "ptfm pitch std ratio", "DEL err"):
-        table.add_column(col, justify="right")
+        table.add_column(escape(col), justify="right")
     for r in report.runs:
         if r["failed"]:
             table.add_row(Path(r["source"]).name, f"yes: {r['reason']}", "", "", "", "", "")
@@ -186,12 +192,18 @@ def simulate(
     transient: float = typer.Option(100.0, help="Start-up time excluded from the metrics [s]."),
     dt: float = typer.Option(0.01, help="Controller step [s]."),
     controller: str = typer.Option("fast", help="'fast' (vectorized, batched) or 'rosco' (the real library)."),
-    discon: Path = typer.Option(..., help="ROSCO parameter file (DISCON.IN)."),
+    discon: Optional[Path] = typer.Option(None, help="ROSCO parameter file (DISCON.IN) [default: the package's "
+                                                     "IEA-15-240-RWT file, dfsm_core/data/DISCON.IN]."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Folder for one CSV/Parquet table per case."),
     fmt: str = typer.Option("csv", "--format", help="Table format: csv or parquet."),
     as_json: bool = typer.Option(False, "--json", help="Print the per-case metrics as one JSON object."),
+    extrapolate: bool = typer.Option(False, "--extrapolate", help="Allow mean winds more than 1 m/s outside the "
+                                     "model's bins (the nearest bin is held: an extrapolation)."),
 ) -> None:
-    """Simulate the DFSM in closed loop on generated load cases (IEC Kaimal wind, JONSWAP waves)."""
+    """Simulate the DFSM in closed loop on generated load cases (IEC Kaimal wind, JONSWAP waves).
+
+    Metrics in SI units, the same as studies and the API: tower-base DEL [N m], generator
+    speed std and max [rad/s], mean power [W]."""
     import numpy as np
 
     from dfsm_core import DFSMError
@@ -203,9 +215,19 @@ def simulate(
 
     if fmt not in ("csv", "parquet"):
         _fail(f"--format must be csv or parquet; got {fmt!r}")
+    if discon is None:
+        from dfsm_core.turbine import default_discon_path
+
+        discon = default_discon_path()
     make = _controller_factory(controller, discon)
     try:
         model = DFSM.load(model_path)
+        lo, hi = float(np.min(model.winds)), float(np.max(model.winds))
+        outside = [w for w in wind if not lo - SIMULATE_WIND_MARGIN <= w <= hi + SIMULATE_WIND_MARGIN]
+        if outside and not extrapolate:
+            _fail(f"--wind {outside[0]:g}: outside the model's bins ({lo:g}-{hi:g} m/s, "
+                  f"+/- {SIMULATE_WIND_MARGIN:g} m/s); the DFSM would extrapolate (the nearest bin held). "
+                  f"Fit bins there, or pass --extrapolate")
         cases = [LoadCase(w, seed=1000 * int(round(w)) + s, duration=duration, dt=dt, transient=transient)
                  for w in wind for s in range(1, seeds + 1)]
         gen = [c.generate() for c in cases]
@@ -226,7 +248,8 @@ def simulate(
                 ctrl.close()
             for j, i in enumerate(idx):
                 c = cases[i]
-                row = {"mean_wind": c.mean_wind, "seed": c.seed, "failed": bool(res.failed[j]), "reason": res.reasons[j]}
+                row = {"mean_wind": c.mean_wind, "seed": c.seed, "failed": bool(res.failed[j]), "reason": res.reasons[j],
+                       "extrapolated": not lo - SIMULATE_WIND_MARGIN <= c.mean_wind <= hi + SIMULATE_WIND_MARGIN}
                 if not res.failed[j]:
                     ts = res.series(j)
                     keep = ts.trim(transient)
@@ -244,15 +267,16 @@ def simulate(
     if as_json:
         print(json.dumps({"cases": rows}))
         return
-    table = Table(title=f"closed-loop simulation of {model_path.name} with {controller}")
-    for col in ("wind [m/s]", "seed", "failed", "tower-base DEL [MN-m]", "gen speed std [rpm]", "mean power [MW]"):
-        table.add_column(col, justify="right")
+    table = Table(title=escape(f"closed-loop simulation of {model_path.name} with {controller}"))
+    for col in ("wind [m/s]", "seed", "failed", "del_twr_bs_my [N m]", "gen_speed_std [rad/s]", "mean_power [W]"):
+        table.add_column(escape(col), justify="right")
     for r in rows:
+        wtxt = f"{r['mean_wind']:g}" + (" (extrapolated)" if r["extrapolated"] else "")
         if r["failed"]:
-            table.add_row(f"{r['mean_wind']:g}", str(r["seed"]), f"yes: {r['reason']}", "", "", "")
+            table.add_row(wtxt, str(r["seed"]), escape(f"yes: {r['reason']}"), "", "", "")
         else:
-            table.add_row(f"{r['mean_wind']:g}", str(r["seed"]), "no", f"{r['del_twr_bs_my'] / 1e6:.2f}",
-                          f"{r['gen_speed_std'] * 30 / 3.141592653589793:.3f}", f"{r['mean_power'] / 1e6:.2f}")
+            table.add_row(wtxt, str(r["seed"]), "no", f"{r['del_twr_bs_my']:.4g}",
+                          f"{r['gen_speed_std']:.4g}", f"{r['mean_power']:.4g}")
     out.print(table)
 
 

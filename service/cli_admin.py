@@ -29,9 +29,9 @@ __all__ = ["register"]
 
 err = Console(stderr=True, soft_wrap=True)
 
-db_app = typer.Typer(no_args_is_help=True, help="Database schema (Alembic migrations).")
-team_app = typer.Typer(no_args_is_help=True, help="Teams (every study, dataset and result belongs to one).")
-key_app = typer.Typer(no_args_is_help=True, help="Team API keys.")
+db_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True, help="Database schema (Alembic migrations).")
+team_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True, help="Teams (every study, dataset and result belongs to one).")
+key_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True, help="Team API keys.")
 
 _URL_HELP = "Database URL (default: DFSM_DATABASE_URL / DATABASE_URL / the embedded SQLite file)."
 
@@ -306,7 +306,9 @@ def run(
     study_file: Path = typer.Argument(..., metavar="STUDY.yaml", help="Study specification (YAML or JSON)."),
     db: Optional[str] = typer.Option(None, "--db", help="Database URL (default: DFSM_DATABASE_URL, else the "
                                                         "embedded SQLite file ./.dfsm/dfsm.db)."),
-    team: str = typer.Option("local", "--team", help="Team the study belongs to (created if missing)."),
+    team: str = typer.Option("local", "--team", envvar="DFSM_TEAM",
+                             help="Team the study belongs to (created if missing; env DFSM_TEAM; "
+                                  "`dfsm team list` shows it)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as one JSON object."),
 ) -> None:
     """Run a whole study on this machine and print the optimum.
@@ -320,13 +322,12 @@ def run(
     import time
 
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-    from rich.table import Table
 
     from dfsm_core.studies import load_study
 
     from .artifacts import ArtifactStore
     from .db import repository as repo
-    from .db.session import session_scope
+    from .db.session import redact_url, session_scope
     from . import studies_service as svc
 
     try:
@@ -349,10 +350,14 @@ def run(
         with session_scope(sessions) as s:
             try:
                 t = repo.get_team_by_name(s, team)
+                created = False
             except repo.NotFound:
                 t = repo.create_team(s, team)
+                created = True
             study = svc.submit_study(s, t.id, spec.to_dict())
             study_id, team_id = study.id, t.id
+        err.print(f"study {study_id} of team {team!r}{' (team created)' if created else ''} in "
+                  f"{redact_url(settings.database_url)}", highlight=False)
         executor = InProcessExecutor(sessions, ArtifactStore(settings.artifact_dir).ensure())
         svc.kick(executor, study_id)
         t0 = time.perf_counter()
@@ -369,7 +374,8 @@ def run(
             info = (f"iteration {p.get('iteration', 0)}  HF {p.get('n_hf', 0)}  LF {p.get('n_lf', 0)}"
                     + (f"  radius {p['radius']:.3g}" if isinstance(p.get("radius"), float) else "")
                     + (f"  best {best:.6g}" if isinstance(best, float) else ""))
-            progress.update(task, description=f"study {study_id} {st.status}: {p.get('phase', '')}", info=info)
+            shown = svc.public_status(st.status, p)
+            progress.update(task, description=f"study {study_id} {shown}: {p.get('phase', '')}", info=info)
             if quiet and not as_json and info != last["line"]:
                 err.print(f"study {study_id}: {p.get('phase', '')}  {info}", highlight=False)
                 last["line"] = info
@@ -395,7 +401,7 @@ def run(
     opt = prog.get("optimum")
     front = prog.get("ccd")
     if as_json:
-        print(json.dumps({"study_id": study_id, "status": status, "error": error, "wall_s": wall,
+        print(json.dumps({"study_id": study_id, "team": team, "status": status, "error": error, "wall_s": wall,
                           "hf_rows": len(rows), "hf_rows_cached": cached, "optimum": opt,
                           **({"pareto": [p for p in front["points"] if p["on_front"]]} if front else {})},
                          default=lambda v: None))
@@ -406,30 +412,73 @@ def run(
               f"`dfsm hf pull ID` / `dfsm hf push ID FILES...`; the study then resumes in the server")
     if status != "done" or not (opt or front):
         _fail(f"study {study_id} {status}: {error or prog.get('message') or 'no optimum'}")
+    infeasible = bool(opt) and not opt.get("feasible")
     if as_json:
+        if infeasible:
+            raise typer.Exit(code=EXIT_INFEASIBLE)
         return
     if front:
         _print_front(study_id, spec, front, wall)
         return
-    table = Table(title=f"optimum of study {study_id} ({spec.name}, fidelity {spec.fidelity})", show_header=True)
-    table.add_column("quantity")
-    table.add_column("value", justify="right")
-    for k, v in opt["x"].items():
-        table.add_row(k, _fmt(v))
-    for o in spec.objectives:
-        table.add_row(f"objective {o.name} ({o.sense})", _fmt(opt.get("objective")))
-    for k, v in (opt.get("constraints") or {}).items():
-        table.add_row(f"constraint {k}", _fmt(v))
-    table.add_row("feasible", "yes" if opt.get("feasible") else "no")
-    table.add_row("HF / LF evaluations", f"{opt.get('n_hf')} / {opt.get('n_lf')}")
-    table.add_row("HF rows (cached)", f"{len(rows)} ({cached})")
-    table.add_row("iterations", str(opt.get("nit")))
-    table.add_row("wall time (s)", f"{wall:.1f}")
     from rich.console import Console
 
-    Console().print(table)
+    Console().print(optimum_table(opt, title=f"study {study_id} ({spec.name}, fidelity {spec.fidelity}, team "
+                                             f"{team!r})", objectives=spec.objectives,
+                                  extra=[("HF rows (cached)", f"{len(rows)} ({cached})"),
+                                         ("wall time [s]", f"{wall:.1f}")]))
     print(f"optimum: {json.dumps(opt['x'])}")
     print(f"objective: {opt.get('objective')}  status {opt.get('status')}: {opt.get('message')}")
+    if infeasible:
+        err.print(f"study {study_id}: no feasible point found (max scaled violation "
+                  f"{_fmt(opt.get('max_violation'))}); the point shown is the least infeasible", highlight=False)
+        raise typer.Exit(code=EXIT_INFEASIBLE)
+
+
+#: Exit code of ``dfsm run`` (and ``dfsm submit --wait``) when the study finished without a feasible point.
+EXIT_INFEASIBLE = 3
+
+
+def optimum_table(opt: dict, *, title: str, objectives=(), extra=()):
+    """The optimum as a rich table (``dfsm run``, ``dfsm optimum``): the point, objective and
+    constraints, feasibility, convergence (when the result says), variables at a bound, the x0
+    baseline and the relative improvement. An infeasible result is titled as such."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    feasible = bool(opt.get("feasible"))
+    head = "optimum" if feasible else "best INFEASIBLE point (no feasible point found)"
+    table = Table(title=escape(f"{head} of {title}"), show_header=True)
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    table.add_column("baseline x0", justify="right")
+    base = opt.get("baseline") or {}
+    bx = base.get("x") or {}
+    at_bounds = opt.get("at_bounds")
+    bounds = {}
+    if isinstance(at_bounds, dict):
+        bounds = at_bounds
+    elif isinstance(at_bounds, (list, tuple)):
+        bounds = {str(k): "bound" for k in at_bounds}
+    for k, v in (opt.get("x") or {}).items():
+        flag = f" (at {bounds[k]} bound)" if k in bounds and bounds[k] in ("lower", "upper") else (
+            " (at a bound)" if k in bounds else "")
+        table.add_row(escape(k + flag), _fmt(v), _fmt(bx.get(k)) if bx else "-")
+    names = [f"{o.name} ({o.sense})" for o in objectives] or ["objective"]
+    for n in names:
+        table.add_row(escape(f"objective {n}"), _fmt(opt.get("objective")), _fmt(base.get("objective")))
+    for k, v in (opt.get("constraints") or {}).items():
+        table.add_row(escape(f"constraint {k}"), _fmt(v), _fmt((base.get("constraints") or {}).get(k)))
+    table.add_row("feasible", "yes" if feasible else "NO", ("yes" if base.get("feasible") else "no") if base else "-")
+    imp = opt.get("improvement")
+    table.add_row("improvement over x0", "-" if imp is None else f"{100 * imp:+.2f} %", "")
+    if "converged" in opt:
+        conv = "yes" if opt.get("converged") else "no"
+        table.add_row("converged", escape(conv + (f" - {opt['message']}" if opt.get("message") else "")), "")
+    table.add_row("HF / LF evaluations", f"{opt.get('n_hf')} / {opt.get('n_lf')}", "")
+    table.add_row("iterations", str(opt.get("nit")), "")
+    for k, v in extra:
+        table.add_row(escape(k), escape(str(v)), "")
+    return table
 
 
 def _print_front(study_id: int, spec, front: dict, wall: float) -> None:

@@ -24,7 +24,7 @@ __all__ = ["hf_app"]
 
 err = Console(stderr=True, soft_wrap=True)
 
-hf_app = typer.Typer(no_args_is_help=True,
+hf_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True,
                      help="HF requests of external studies: list, download the bundle, upload the OpenFAST outputs.")
 
 _URL = typer.Option("http://127.0.0.1:8000", "--url", envvar="DFSM_URL", help="The service ($DFSM_URL).")

@@ -26,9 +26,20 @@ from .db import repository as repo
 from .db.models import EvalState, Evaluation, Study, StudyStatus
 
 __all__ = ["submit_study", "cancel_study", "resume_study", "study_rows", "kick", "make_dispatcher",
-           "NoOptimum", "get_optimum"]
+           "NoOptimum", "get_optimum", "public_status"]
 
 logger = logging.getLogger(__name__)
+
+
+def public_status(status: str, progress: Optional[Mapping[str, Any]]) -> str:
+    """The status people see: ``awaiting_hf`` only while the study waits for HF requests to be
+    answered (``hf: {backend: external}``); a study whose HF rows the service computes itself
+    (the reference backend in-process, OpenFAST on the ``hifi`` workers) is ``running`` then
+    (its ``progress.phase`` is ``hf`` and ``progress.waiting_on`` counts the rows). The stored
+    status (the control loop's state machine) keeps ``awaiting_hf`` in both cases."""
+    if status == StudyStatus.AWAITING_HF.value and not (progress or {}).get("hf_requests"):
+        return StudyStatus.RUNNING.value
+    return status
 
 
 class NoOptimum(repo.NotFound):

@@ -373,6 +373,7 @@ def _step(ctx: Context, study_id: int, token: str, snap: _Snapshot, redispatch: 
                     assert driver is not None
                     results = [plan.aggregate(p, [_outcome(rows[i]) for i in group])
                                for p, group in zip(pend["points"], pend["rows"])]
+                    _note_baseline(env, plan, pend["points"], results, "high")
                     driver.tell(results, pend["request_id"])
                 env["pending"] = None
                 env["lf_reply"] = None
@@ -570,11 +571,68 @@ def studies_ready(s: Session, team_id: int, evaluation_ids: Iterable[int], *,
     return targets
 
 
+def _same_point(a: Mapping[str, float], b: Mapping[str, float]) -> bool:
+    return set(a) == set(b) and all(math.isclose(float(a[k]), float(b[k]), rel_tol=1e-9, abs_tol=1e-12) for k in a)
+
+
+def _note_baseline(env: dict, plan: Plan, points: Iterable[Mapping[str, float]], results: Iterable[Any],
+                   fidelity: str) -> None:
+    """Keep the metrics of the initial point ``x0`` (the baseline of the optimum) when it is among
+    ``points`` (evaluated at ``fidelity``), once."""
+    if env.get("baseline") is not None or not plan.x0:
+        return
+    for p, r in zip(points, results):
+        if _same_point(p, plan.x0) and not getattr(r, "reason", None):
+            env["baseline"] = {"fidelity": fidelity, "metrics": {k: float(v) for k, v in dict(r.metrics).items()}}
+            return
+
+
+def baseline_of(env: Mapping[str, Any], driver: Driver, plan: Plan, optimum: Mapping[str, Any]) -> dict:
+    """The optimum's baseline fields: ``baseline`` (x0 with its objective, constraints and
+    feasibility at the fidelity that ranks points, or ``None`` when x0 was not evaluated there)
+    and ``improvement`` (relative objective improvement over the baseline, positive = better;
+    ``None`` without a baseline or when the baseline objective is 0)."""
+    import numpy as np
+
+    from dfsm_core.optimize.problem import make_result
+
+    import json
+
+    from .drivers import SingleFidelityDriver
+
+    b = env.get("baseline")
+    if b is None and isinstance(driver, SingleFidelityDriver):
+        for key, rec in driver.state_dict().get("archive", {}).items():
+            if _same_point(json.loads(key), plan.x0) and rec and not rec.get("reason"):
+                b = {"fidelity": driver.fidelity, "metrics": dict(rec.get("metrics") or {})}
+                break
+    if b is None:
+        return {"baseline": None, "improvement": None}
+    prob = plan.problem
+    metrics = {k: (math.nan if v is None else float(v)) for k, v in b["metrics"].items()}
+    try:
+        u0 = np.asarray(prob.to_unit(plan.x0, "x0"), float)
+        r = make_result(prob, u0, metrics, feas_tol=1e-6, success=False, status=0, message="x0", n_lf=0, n_hf=0,
+                        nit=0, history=[], fidelity=b["fidelity"])
+    except Exception:  # noqa: BLE001 - a metric missing at x0: no baseline rather than no result
+        return {"baseline": None, "improvement": None}
+    base = {"x": dict(plan.x0), "objective": r.objective if math.isfinite(r.objective) else None,
+            "constraints": {k: (v if math.isfinite(v) else None) for k, v in r.constraints.items()},
+            "feasible": r.feasible, "fidelity": b["fidelity"]}
+    imp = None
+    opt_obj = optimum.get("objective")
+    if base["objective"] not in (None, 0.0) and isinstance(opt_obj, (int, float)) and math.isfinite(opt_obj):
+        sign = -1.0 if prob.objectives[0].sense == "max" else 1.0
+        imp = sign * (base["objective"] - float(opt_obj)) / abs(base["objective"])
+    return {"baseline": base, "improvement": imp}
+
+
 def _finish(ctx: Context, s: Session, study_id: int, token: str, snap: _Snapshot, env: dict, driver: Driver,
             plan: Plan) -> str:
     res = driver.result()
     optimum = res.to_dict()
     optimum.pop("history", None)
+    optimum.update(baseline_of(env, driver, plan, optimum))
     failed = res.status == -1 or not math.isfinite(res.fun)
     env["phase"] = "done"
     progress = {**snap.progress, "phase": "done", "message": res.message, "optimum": optimum, "waiting_on": None}

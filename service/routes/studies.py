@@ -178,13 +178,17 @@ def resume_study(study_id: int, team: CurrentTeam, session: SessionDep, dispatch
 
 @router.get("/{study_id}/iterations", response_model=IterationsPublic, responses=_NOT_FOUND)
 async def list_iterations(study_id: int, request: Request, credentials: BearerCredentials, page: ReadPage,
-                          after: Annotated[Optional[int], Query(ge=-1, description="Only iterations with index > "
-                                                                                   "after.")] = None,
+                          after: Annotated[Optional[int], Query(ge=0, description="Only iterations with seq > after "
+                                                                                  "(seq = index + 1, like the "
+                                                                                  "evaluations' cursor: `after=0` is "
+                                                                                  "every iteration).")] = None,
                           ) -> IterationsPublic:
-    """The study's iterations by index (poll with ``?after=<last index>``)."""
+    """The study's iterations by index (poll with ``?after=<last seq>``; ``seq`` is 1-based,
+    ``index`` 0-based, so ``?after=0`` includes iteration 0)."""
     def read(session: Session, team: Team) -> IterationsPublic:
-        rows, count = repo.list_iterations(session, study_id, team_id=team.id, after=after, offset=page.offset,
-                                           limit=page.limit)
+        rows, count = repo.list_iterations(session, study_id, team_id=team.id,
+                                           after=None if after is None else after - 1,
+                                           offset=page.offset, limit=page.limit)
         return IterationsPublic(data=[IterationPublic.model_validate(r) for r in rows], count=count)
 
     return await team_read(request, credentials, read)

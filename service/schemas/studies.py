@@ -17,7 +17,7 @@ import math
 from datetime import datetime
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from .common import ORMModel
 
@@ -69,7 +69,8 @@ class StudyPublic(ORMModel):
     name: str
     kind: Literal["controller", "ccd"]
     fidelity: Literal["low", "high", "multi"]
-    status: StudyStatusName
+    status: StudyStatusName = Field(description="`awaiting_hf` only while HF requests wait for uploads (external "
+                                                "backend); HF work the service runs itself is `running`.")
     error: Optional[str] = Field(None, description="Why the study failed.")
     attempts: int = Field(description="Times a control step was lost with its worker and retried.")
     model_id: Optional[int] = Field(None, description="The DFSM the low fidelity uses: the stored model the spec named "
@@ -87,6 +88,13 @@ class StudyPublic(ORMModel):
     def _finite(cls, v: Any) -> Any:
         return finite_or_none(v or {})
 
+    @model_validator(mode="after")
+    def _shown_status(self) -> "StudyPublic":
+        from ..studies_service import public_status
+
+        self.status = public_status(self.status, self.progress)
+        return self
+
 
 class StudiesPublic(BaseModel):
     data: list[StudyPublic]
@@ -95,6 +103,7 @@ class StudiesPublic(BaseModel):
 
 class IterationPublic(ORMModel):
     index: int = Field(description="0-based iteration number.")
+    seq: int = Field(0, description="1-based position (index + 1): the `after` cursor, as for evaluations.")
     center: dict[str, Optional[float]] = Field(description="Trust-region centre (or evaluated point), physical units.")
     radius: Optional[float] = Field(None, description="Trust radius (unit box); null for single-fidelity studies.")
     ratio: Optional[float] = Field(None, description="Actual / predicted merit reduction; null when undefined.")
@@ -108,6 +117,11 @@ class IterationPublic(ORMModel):
     @classmethod
     def _finite(cls, v: Any) -> Any:
         return finite_or_none(v)
+
+    @model_validator(mode="after")
+    def _seq(self) -> "IterationPublic":
+        self.seq = self.index + 1
+        return self
 
 
 class IterationsPublic(BaseModel):
@@ -162,6 +176,14 @@ class StudyEvaluationsPublic(BaseModel):
     count: int = Field(description="Number of evaluations matching (all pages).")
 
 
+class BaselinePublic(BaseModel):
+    x: dict[str, Optional[float]] = Field(description="The initial point x0 (physical units).")
+    objective: Optional[float] = Field(None, description="Objective at x0 in its own units.")
+    constraints: dict[str, Optional[float]] = Field(default_factory=dict, description="Constraint metrics at x0.")
+    feasible: bool
+    fidelity: str
+
+
 class OptimumPublic(BaseModel):
     study_id: int
     x: dict[str, Optional[float]] = Field(description="Best feasible point (physical units); the least infeasible if none is.")
@@ -179,6 +201,10 @@ class OptimumPublic(BaseModel):
     n_hf: int
     nit: int
     fidelity: str
+    baseline: Optional[BaselinePublic] = Field(None, description="The initial point x0 at the fidelity that ranks "
+                                               "points (null when x0 was not evaluated there).")
+    improvement: Optional[float] = Field(None, description="Relative objective improvement of x over the baseline "
+                                         "[-] (0.25 = 25 % better; negative = worse); null without a baseline.")
 
 
 class ParetoPointPublic(ORMModel):

@@ -97,10 +97,10 @@ def test_page_counts_are_exact_with_or_without_a_count_query(client, make_team):
         "?offset=4&limit=2": ([4], 5),
         "?offset=5": ([], 5),
         "?offset=9&limit=3": ([], 5),
-        "?after=2": ([3, 4], 2),
-        "?after=4": ([], 0),
-        "?after=-1&limit=1": ([0], 5),
-        "?after=1&offset=1&limit=1": ([3], 3),
+        "?after=3": ([3, 4], 2),     # after = seq = index + 1
+        "?after=5": ([], 0),
+        "?after=0&limit=1": ([0], 5),  # after=0: from iteration 0
+        "?after=2&offset=1&limit=1": ([3], 3),
     }
     for query, (indices, count) in cases.items():
         body = client.get(url + query, headers=team.headers).json()
@@ -123,7 +123,7 @@ def test_a_poll_runs_three_small_queries(client, make_team):
     assert len(seen) == 2, seen
     assert "optimizer_state" not in seen[1] and re.search(r"\bFROM studies\b", seen[1])
     with _statements(engine) as seen:
-        body = client.get(f"/v1/studies/{sid}/iterations?after=4", headers=team.headers).json()
+        body = client.get(f"/v1/studies/{sid}/iterations?after=5", headers=team.headers).json()
     assert body == {"data": [], "count": 0}
     assert len(seen) == 3 and not any("count(" in q.lower() for q in seen), seen
     # the read sessions are autocommit ones on the app's pool (no BEGIN/ROLLBACK round trips)
@@ -159,7 +159,8 @@ def test_reads_see_what_was_just_committed(client, make_team):
         repo.set_study_status(s, sid, "running")
         repo.append_iteration(s, sid, 1, center={"omega_pc": 0.2}, radius=0.1)
     assert client.get(f"/v1/studies/{sid}", headers=team.headers).json()["status"] == "running"
-    assert client.get(f"/v1/studies/{sid}/iterations?after=0", headers=team.headers).json()["count"] == 1
+    assert client.get(f"/v1/studies/{sid}/iterations?after=1", headers=team.headers).json()["count"] == 1
+    assert client.get(f"/v1/studies/{sid}/iterations?after=0", headers=team.headers).json()["count"] == 2
 
 
 def test_read_routes_keep_their_openapi_contract(client):

@@ -105,8 +105,12 @@ def test_multifidelity_study_runs_to_the_library_optimum(client, make_team, refe
         assert row["radius"] == pytest.approx(rec.radius)
         assert set(row["center"]) == {"omega_pc", "zeta_pc"}
     assert its["data"][0]["center"] == {"omega_pc": 0.18, "zeta_pc": 2.2}
-    later = client.get(f"/v1/studies/{sid}/iterations?after=0", headers=h).json()
+    assert [i["seq"] for i in its["data"]] == [1, 2], "seq = index + 1: the ?after= cursor"
+    every = client.get(f"/v1/studies/{sid}/iterations?after=0", headers=h).json()
+    assert [i["index"] for i in every["data"]] == [0, 1], "?after=0 includes iteration 0"
+    later = client.get(f"/v1/studies/{sid}/iterations?after=1", headers=h).json()
     assert [i["index"] for i in later["data"]] == [1] and later["count"] == 1
+    assert client.get(f"/v1/studies/{sid}/iterations?after=-1", headers=h).status_code == 422
 
     # evaluations: one HF row per (point, load case), all done, each with its time series
     evs = client.get(f"/v1/studies/{sid}/evaluations", headers=h).json()
