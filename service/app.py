@@ -179,5 +179,8 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     for module in (health, teams, datasets, studies, evaluations, hf_requests):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(models_routes.router, prefix=API_PREFIX)
+    from .yaml_body import YamlBodyMiddleware
+
+    app.add_middleware(YamlBodyMiddleware)  # POST /v1/studies also takes the study file as YAML
     app.add_middleware(_InFlightLimit, limit=_pool_capacity(engine))
     return app

@@ -25,6 +25,27 @@ SIMULATE_WIND_MARGIN = 1.0
 out = Console(width=None if sys.stdout.isatty() else 160)
 
 
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        from dfsm_core import __version__ as core
+
+        try:
+            dist = version("dfsm-service")
+        except PackageNotFoundError:  # run from a source tree that is not installed
+            dist = core
+        print(f"dfsm {dist} (dfsm_core {core})")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    """DFSM multi-fidelity optimization: fit surrogates of floating wind turbines, run studies,
+    talk to the service (DFSM_URL, DFSM_API_KEY)."""
+
+
 def _fail(msg: str) -> None:
     err.print(f"[bold red]error:[/] {msg}")
     raise typer.Exit(code=2)

@@ -31,7 +31,8 @@ err = Console(stderr=True, soft_wrap=True)
 
 db_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True, help="Database schema (Alembic migrations).")
 team_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True, help="Teams (every study, dataset and result belongs to one).")
-key_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True, help="Team API keys.")
+key_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True,
+                      help="Team API keys: create (on the database) | list, revoke (over HTTP, DFSM_URL/DFSM_API_KEY).")
 
 _URL_HELP = "Database URL (default: DFSM_DATABASE_URL / DATABASE_URL / the embedded SQLite file)."
 
@@ -515,3 +516,6 @@ def register(app: typer.Typer) -> None:
     from .cli_hf import hf_app
 
     app.add_typer(hf_app, name="hf")
+    from .cli_client import register as register_client
+
+    register_client(app, key_app)

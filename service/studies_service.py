@@ -26,7 +26,7 @@ from .db import repository as repo
 from .db.models import EvalState, Evaluation, Study, StudyStatus
 
 __all__ = ["submit_study", "cancel_study", "resume_study", "study_rows", "kick", "make_dispatcher",
-           "NoOptimum", "get_optimum", "public_status"]
+           "NoOptimum", "get_optimum", "public_status", "delete_study"]
 
 logger = logging.getLogger(__name__)
 
@@ -141,6 +141,31 @@ def resume_study(session: Session, team_id: int, study_id: int) -> Study:
     session.flush()
     session.refresh(st)
     return st
+
+
+def delete_study(session: Session, team_id: int, study_id: int) -> None:
+    """Delete a finished (done, failed or cancelled) study with its iterations, Pareto points
+    and HF requests. Its evaluations stay: they are the team's HF cache (``study_id`` cleared).
+
+    Raises
+    ------
+    service.db.repository.NotFound
+        Missing, or another team's ("Study not found").
+    service.db.repository.Conflict
+        The study is queued or running (cancel it first).
+    """
+    from sqlalchemy import delete
+
+    from .db.models import HFRequest, Iteration, ParetoPoint
+
+    study = repo.get_study(session, study_id, team_id=team_id, with_state=False)
+    if study.status not in (StudyStatus.DONE.value, StudyStatus.FAILED.value, StudyStatus.CANCELLED.value):
+        raise repo.Conflict(f"study {study_id} is {study.status}: cancel it first (POST /v1/studies/{study_id}/cancel)")
+    session.execute(update(Evaluation).where(Evaluation.study_id == study_id).values(study_id=None))
+    for model in (Iteration, ParetoPoint, HFRequest):
+        session.execute(delete(model).where(model.study_id == study_id))
+    session.delete(study)
+    session.flush()
 
 
 def study_rows(study: Study) -> list[int]:

@@ -612,6 +612,7 @@ def baseline_of(env: Mapping[str, Any], driver: Driver, plan: Plan, optimum: Map
     metrics = {k: (math.nan if v is None else float(v)) for k, v in b["metrics"].items()}
     try:
         u0 = np.asarray(prob.to_unit(plan.x0, "x0"), float)
+        prob = prob.with_scales(metrics)  # automatic scales: user-unit values and feasibility do not depend on them
         r = make_result(prob, u0, metrics, feas_tol=1e-6, success=False, status=0, message="x0", n_lf=0, n_hf=0,
                         nit=0, history=[], fidelity=b["fidelity"])
     except Exception:  # noqa: BLE001 - a metric missing at x0: no baseline rather than no result

@@ -19,12 +19,13 @@ import logging
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, Response, status
+from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from .. import models_service as svc
 from ..db import repository as repo
-from ..deps import ArtifactsDep, CurrentTeam, PaginationDep, SessionDep
+from ..deps import ArtifactsDep, CurrentTeam, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..schemas.models import ModelCreate, ModelDetailPublic, ModelPublic, ModelsPublic
 from .studies import get_dispatcher
@@ -54,6 +55,56 @@ def create_model(body: ModelCreate, team: CurrentTeam, session: SessionDep, disp
     svc.send_fit(dispatcher, row.id)  # only after the commit
     response.headers["Location"] = f"/v1/models/{row.id}"
     return ModelDetailPublic.of(row)
+
+
+def _store_upload(session, store, team_id: int, staged, name: str):
+    """Check an uploaded ``.dfsm.npz`` by loading it, store it content-addressed, record it ``done``."""
+    from dfsm_core.dfsm import DFSM
+    from workers.model_fits import MODEL_EXT, MODEL_KIND
+
+    if not staged.filename.endswith(".npz"):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+                            detail=f"file: {staged.filename}: expected a model file written by `dfsm fit` (.dfsm.npz)")
+    try:
+        model = DFSM.load(staged.path)
+    except Exception as exc:  # noqa: BLE001 - hostile or foreign bytes are bad input, never a 500
+        msg = str(exc).replace(str(staged.path), staged.filename)
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+                            detail=f"file: {staged.filename}: not a DFSM model file ({msg})") from None
+    rel = store.content_name(MODEL_KIND, staged.sha256, MODEL_EXT)
+    store.put(staged.path, rel)
+    row = repo.create_model(session, team_id, name or staged.filename[:200],
+                            {"uploaded": {"filename": staged.filename, "sha256": staged.sha256}, "dataset_ids": []})
+    repo.finish_model(session, row.id, "done", fit_report=dict(model.report or {}), artifact_path=rel,
+                      fingerprint=model.fingerprint())
+    session.commit()
+    session.refresh(row)
+    return ModelDetailPublic.of(row)
+
+
+@router.post("/upload", response_model=ModelDetailPublic, status_code=status.HTTP_201_CREATED,
+             openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+                 "type": "object", "required": ["file"], "properties": {
+                     "file": {"type": "string", "format": "binary", "description": "A `.dfsm.npz` model file."},
+                     "name": {"type": "string", "description": "Display name (default: the file name)."}}}}}}},
+             responses={413: {"model": ErrorPublic}, 422: {"model": ErrorPublic,
+                                                           "description": "Not a DFSM model file."}})
+async def upload_model(request: Request, team: CurrentTeam, session: SessionDep, store: ArtifactsDep,
+                       settings: SettingsDep) -> ModelDetailPublic:
+    """Store a DFSM fitted elsewhere (``dfsm fit -o m.dfsm.npz``): it is checked by loading it and
+    recorded ``done`` with its fit report; studies use it with ``dfsm: {model_id: N}``."""
+    from ..uploads import UploadError, parse_upload
+
+    with store.staging() as folder:
+        try:
+            parsed = await parse_upload(request, folder, settings.max_upload_bytes)
+            files = parsed.check_parts("file", ("name",))
+        except UploadError as exc:
+            raise HTTPException(exc.status_code, detail=exc.detail) from None
+        if len(files) != 1:
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail="file: upload exactly one model file")
+        name = (parsed.fields.get("name") or [""])[0].strip()
+        return await run_in_threadpool(_store_upload, session, store, team.id, files[0], name)
 
 
 @router.get("", response_model=ModelsPublic)

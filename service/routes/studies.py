@@ -128,7 +128,8 @@ DispatcherDep = Annotated[Any, Depends(get_dispatcher)]
 def submit_study(body: StudyCreate, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep,
                  artifacts: ArtifactsDep, response: Response) -> StudyPublic:
     """Submit a study; it is queued at once and runs in the background (poll it).
-    ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``)."""
+    ``spec.dfsm`` may be ``{model_id: N}``: a stored model of the team (``/v1/models``).
+    The body may also be YAML (``Content-Type: application/yaml``): the study file as it is."""
     study = svc.submit_study(session, team.id, body.spec, name=body.name, artifacts=artifacts)
     session.commit()
     svc.kick(dispatcher, study.id)  # only after the commit
@@ -174,6 +175,16 @@ def resume_study(study_id: int, team: CurrentTeam, session: SessionDep, dispatch
     session.commit()
     svc.kick(dispatcher, study.id, resumed=True)
     return StudyPublic.model_validate(study)
+
+
+@router.delete("/{study_id}", status_code=status.HTTP_204_NO_CONTENT,
+               responses={**_NOT_FOUND, 409: {"model": ErrorPublic, "description": "Queued or running: cancel first."}})
+def delete_study(study_id: int, team: CurrentTeam, session: SessionDep) -> Response:
+    """Delete a finished, failed or cancelled study (its iterations, Pareto points and HF
+    requests); its evaluations stay in the team's HF cache."""
+    svc.delete_study(session, team.id, study_id)
+    session.commit()
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.get("/{study_id}/iterations", response_model=IterationsPublic, responses=_NOT_FOUND)

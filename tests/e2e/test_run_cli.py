@@ -71,6 +71,8 @@ def test_dfsm_run_finishes_and_prints_the_optimum(tmp_path, study_file):
     assert 0.1 <= x["omega_pc"] <= 0.3 and 0.6 <= x["zeta_pc"] <= 3.0
     assert float(lines["objective"].split()[0]) > 0
     assert "optimum of study 1" in out.stdout and "feasible" in out.stdout
+    assert "baseline x0" in out.stdout and "improvement over x0" in out.stdout
+    assert "study 1 of team 'local' (team created)" in out.stderr, "the team is named, never hidden"
 
     # the same study again: every HF evaluation comes from the database, same optimum
     again = _dfsm(["run", study_file.name, "--json"], tmp_path)
@@ -79,6 +81,25 @@ def test_dfsm_run_finishes_and_prints_the_optimum(tmp_path, study_file):
     assert res["status"] == "done" and res["study_id"] == 2
     assert res["hf_rows"] >= 1 and res["hf_rows_cached"] == res["hf_rows"]
     assert res["optimum"]["x"] == x
+    assert res["team"] == "local"
+    base = res["optimum"]["baseline"]
+    assert base["x"] == {"omega_pc": 0.18, "zeta_pc": 2.2} and base["fidelity"] == "high"
+    assert base["objective"] > 0 and set(base["constraints"]) == {"overspeed_ratio"}
+    expected = (base["objective"] - res["optimum"]["objective"]) / base["objective"]
+    assert res["optimum"]["improvement"] == pytest.approx(expected, rel=1e-12)
+    assert res["optimum"]["improvement"] >= 0, "the optimum is never worse than x0, which it evaluated"
+
+
+def test_dfsm_run_of_an_infeasible_study_says_so_and_exits_3(tmp_path):
+    """No point meets the constraint: the result is titled infeasible and the exit code is 3."""
+    spec = tmp_path / "infeasible.yaml"
+    spec.write_text(TINY_YAML.replace("{name: overspeed_ratio, upper: 1.25}", "{name: overspeed_ratio, upper: 0.5}")
+                    .replace("max_iter: 2", "max_iter: 1"))
+    out = _dfsm(["run", spec.name, "--team", "acme"], tmp_path)
+    assert out.returncode == 3, out.stdout + out.stderr
+    assert "best INFEASIBLE point" in out.stdout and "optimum of" not in out.stdout
+    assert "no feasible point found" in out.stderr
+    assert "study 1 of team 'acme'" in out.stderr
 
 
 def test_dfsm_run_refuses_a_bad_spec_naming_the_field(tmp_path):
