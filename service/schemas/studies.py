@@ -19,6 +19,8 @@ from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, Field, field_validator, model_validator
 
+from dfsm_core.units import UNITS_DOC
+
 from .common import ORMModel
 
 __all__ = [
@@ -142,7 +144,7 @@ class EvaluationPublic(ORMModel):
     attempts: int
     reason: Optional[str] = Field(None, description="Why it failed.")
     metrics: Optional[dict[str, Optional[float]]] = Field(None, description="Per-case metrics; null until done and "
-                                                                            "when failed.")
+                                                                            "when failed. " + UNITS_DOC)
     has_timeseries: bool = False
     created_at: datetime
     started_at: Optional[datetime] = None
@@ -190,8 +192,9 @@ class OptimumPublic(BaseModel):
     x_unit: list[Optional[float]]
     fun: Optional[float] = Field(None, description="Scaled objective at x.")
     objective: Optional[float] = Field(None, description="Objective at x in its own units.")
-    constraints: dict[str, Optional[float]]
-    metrics: dict[str, Optional[float]] = Field(description="Every metric at x (HF for high/multi, LF for low).")
+    constraints: dict[str, Optional[float]] = Field(description="Constraint metrics at x, in the metrics' units.")
+    metrics: dict[str, Optional[float]] = Field(description="Every metric at x (HF for high/multi, LF for low). "
+                                                + UNITS_DOC)
     feasible: bool
     max_violation: Optional[float] = None
     success: bool = Field(description="Converged and feasible.")

@@ -369,3 +369,23 @@ def test_a_failing_initial_point_fails_the_study_with_a_reason(client, make_team
     assert (r.status_code, r.json()) == (404, {"detail": f"Study failed: it has no optimum ({body['error']})"})
     assert client.get(f"/v1/evaluations/{ev['id']}/timeseries", headers=h).json() == {
         "detail": "Time series not found"}
+
+
+def test_awaiting_hf_is_shown_only_while_hf_requests_wait(client, make_team):
+    """A study whose HF rows the service computes itself (reference backend, in-process or on
+    the hifi workers) is ``running`` to its users, although the control loop stores
+    ``awaiting_hf``; only a study waiting for uploads (HF requests) shows ``awaiting_hf``."""
+    from service.db import repository as repo
+    from service.db.session import session_scope
+
+    team = make_team("acme")
+    with session_scope(client.app.state.db.sessions) as s:
+        st = repo.create_study(s, team.id, "s", "controller", "multi", {"name": "s"})
+        repo.set_study_status(s, st.id, "awaiting_hf")
+        st.progress = {"phase": "hf", "hf_rows": [1, 2], "waiting_on": {"running": 2}}
+        sid = st.id
+    body = client.get(f"/v1/studies/{sid}", headers=team.headers).json()
+    assert body["status"] == "running" and body["progress"]["phase"] == "hf"
+    with session_scope(client.app.state.db.sessions) as s:
+        repo.get_study(s, sid).progress = {"phase": "hf", "hf_rows": [1, 2], "hf_requests": [7]}
+    assert client.get(f"/v1/studies/{sid}", headers=team.headers).json()["status"] == "awaiting_hf"
