@@ -166,7 +166,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
         title="DFSM multi-fidelity optimization service",
         version=__version__,
         description=DESCRIPTION,
-        docs_url="/docs",
+        docs_url=None,  # served by service.ui with local assets (no CDN)
         redoc_url=None,
         openapi_url="/openapi.json",
         lifespan=lifespan,
@@ -179,6 +179,12 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     for module in (health, teams, datasets, studies, evaluations, hf_requests):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(models_routes.router, prefix=API_PREFIX)
+    from .routes import analysis
+
+    app.include_router(analysis.router, prefix=API_PREFIX)
+    from . import ui
+
+    ui.install(app)  # the dashboard at /ui, Swagger UI and ReDoc served locally
     from .yaml_body import YamlBodyMiddleware
 
     app.add_middleware(YamlBodyMiddleware)  # POST /v1/studies also takes the study file as YAML

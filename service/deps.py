@@ -80,10 +80,20 @@ def current_team(
     credentials: Annotated[Optional[HTTPAuthorizationCredentials], Depends(_bearer)],
     session: Annotated[Session, Depends(get_session)],
     settings: Annotated[Settings, Depends(get_settings_dep)],
+    request: Request,
 ) -> Team:
     """The team of the request's API key; 401 with :data:`~service.auth.UNAUTHORIZED_DETAIL`
-    when the header is missing, not ``Bearer``, or the key is unknown or revoked."""
+    when the header is missing, not ``Bearer``, or the key is unknown or revoked.
+
+    Without the header, a GET/HEAD request may carry the dashboard's signed session cookie
+    instead (:mod:`service.ui.session`)."""
     if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
+        if request is not None and request.method in ("GET", "HEAD"):
+            from .ui.session import COOKIE, team_of_cookie
+
+            team = team_of_cookie(request.cookies.get(COOKIE), session, settings.pepper())
+            if team is not None:
+                return team
         raise _unauthorized()
     try:
         return repo.authenticate_key(session, credentials.credentials.strip(), settings.pepper())

@@ -445,10 +445,63 @@ def _write_iterations(s: Session, study_id: int, env: dict, driver: Driver, plan
         payload = rec.to_dict()
         if rec.candidate is not None:
             payload["candidate_x"] = _unit_point(problem, rec.candidate)
+        values = _iteration_values(driver, problem, rec)
+        if values:
+            payload["values"] = values
         repo.append_iteration(s, study_id, rec.iteration, center=center,
                               radius=math.nan if rec.radius is None else float(rec.radius),
                               ratio=rec.ratio, accepted=bool(rec.accepted), merit=rec.merit, payload=payload)
     env["iterations"] = max(start, len(history))
+
+
+def _iteration_values(driver: Driver, problem, rec) -> dict:
+    """Objective and constraint values (user units) the optimizer knew at an iteration's centre
+    and candidate, per fidelity: ``{"center": {"high": {"objective": .., "constraints": {..}},
+    "low": {..}}, "candidate": {..}}`` (what the dashboard's convergence history plots)."""
+    import json
+
+    import numpy as np
+
+    from .drivers import SingleFidelityDriver
+
+    def summary(metrics) -> Optional[dict]:
+        if not metrics:
+            return None
+        m = {k: (math.nan if v is None else float(v)) for k, v in dict(metrics).items()}
+        try:
+            obj = float(problem.objectives[0].value(m))
+        except (KeyError, TypeError, ValueError):
+            return None
+        fin = lambda v: v if v is not None and math.isfinite(v) else None  # noqa: E731
+        return {"objective": fin(obj), "constraints": {c.name: fin(m.get(c.name)) for c in problem.constraints}}
+
+    found: dict = {}
+    machine = getattr(driver, "machine", None)
+    archive = getattr(machine, "_s", {}).get("archive") if machine is not None else None
+    for role, u in (("center", rec.center), ("candidate", rec.candidate)):
+        if u is None:
+            continue
+        u = np.asarray(u, dtype=float)
+        out: dict = {}
+        if archive:
+            for e in archive:
+                if np.max(np.abs(np.asarray(e["u"], dtype=float) - u)) <= 1e-9:
+                    for fid, key in (("high", "hf"), ("low", "lf")):
+                        v = summary(e.get(key))
+                        if v is not None:
+                            out[fid] = v
+                    break
+        elif isinstance(driver, SingleFidelityDriver):
+            x = problem.from_unit(np.clip(u, 0.0, 1.0))
+            for k, r in driver.state_dict().get("archive", {}).items():
+                if _same_point(json.loads(k), x):
+                    v = summary((r or {}).get("metrics"))
+                    if v is not None:
+                        out[driver.fidelity] = v
+                    break
+        if out:
+            found[role] = out
+    return found
 
 
 def _unit_point(problem, u) -> dict:

@@ -67,7 +67,7 @@ async def team_read(request: Request, credentials: Optional[HTTPAuthorizationCre
     def work() -> T:
         session = state.read_sessions()
         try:
-            return read(session, current_team(credentials, session, state.settings))
+            return read(session, current_team(credentials, session, state.settings, request))
         finally:
             session.close()
 
