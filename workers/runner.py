@@ -831,11 +831,12 @@ def run_lofi(ctx: Context, study_id: int, seq: int) -> str:
         logger.exception("study %s: LF work failed", study_id)
         _fail_study(ctx, study_id, me, f"low-fidelity work failed: {type(exc).__name__}: {exc}")
         return "failed"
+    report = reply["model"].pop("report", None) if pend["kind"] == "fit" and isinstance(reply.get("model"), dict) else None
     env["lf_reply"] = reply
     try:
         with session_scope(ctx.sessions) as s:
             if pend["kind"] == "fit":
-                _record_model(s, study_id, snap, reply["model"])
+                _record_model(s, study_id, snap, reply["model"], report)
             repo.save_optimizer_state(s, study_id, snap.version, env)
             released = _release(s, study_id, me, QUEUED)
     except repo.StaleVersion as exc:
@@ -900,7 +901,8 @@ def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
     rel = _store_model(ctx, model)
     return {"artifact": rel, "fingerprint": model.fingerprint(), "fit_s": fit_s, "rows": ids,
             "margin": info.get("margin"), "max_real_eig_grid": float(info.get("max_real_eig_grid", math.nan)),
-            "winds": [float(w) for w in model.winds]}
+            "winds": [float(w) for w in model.winds],
+            "report": model.report}  # the full fit report: to the model row only, not the optimizer state
 
 
 def _store_model(ctx: Context, model) -> str:
@@ -917,7 +919,18 @@ def _store_model(ctx: Context, model) -> str:
     return rel
 
 
-def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping) -> None:
+def _jsonable_report(report: Optional[Mapping]) -> dict:
+    """The model's fit report as plain JSON (non-finite numbers as None); {} without one."""
+    import json
+
+    if not report:
+        return {}
+    return json.loads(json.dumps(report, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)),
+                      parse_constant=lambda c: None)
+
+
+def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping,
+                  report: Optional[Mapping] = None) -> None:
     """A ``dfsm_models`` row for the fitted model, linked from the study."""
     from .study_specs import training
 
@@ -926,7 +939,8 @@ def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping) ->
                             {"training": {"point": tr.point, "load_cases": tr.load_cases.to_dict(), "fit": tr.fit},
                              "study_id": study_id})
     repo.claim_model(s, row.id, f"study {study_id}")
-    repo.finish_model(s, row.id, "done", fit_report={k: v for k, v in model.items() if k != "rows"},
+    repo.finish_model(s, row.id, "done", fit_report={**{k: v for k, v in model.items() if k != "rows"},
+                                                     **_jsonable_report(report)},
                       artifact_path=model["artifact"], fingerprint=model["fingerprint"])
     s.execute(update(Study).where(Study.id == study_id).values(model_id=row.id)
               .execution_options(synchronize_session=False))

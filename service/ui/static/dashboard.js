@@ -42,12 +42,14 @@ function objName(spec) {
   const o = (spec.objectives || [])[0];
   return o ? (typeof o === "string" ? o : o.name) : "objective";
 }
-const PLOT_CFG = {displaylogo: false, responsive: true};
+const PLOT_CFG = {displaylogo: false, responsive: true, displayModeBar: "hover"};
 function plot(id, traces, layout) {
   const div = document.getElementById(id);
   if (!div) return;
-  Plotly.react(div, traces, Object.assign({margin: {l: 70, r: 20, t: 36, b: 48}, legend: {orientation: "h", y: -0.2},
-    hovermode: "closest"}, layout), PLOT_CFG);
+  const lay = Object.assign({margin: {l: 70, r: 20, t: 40, b: 48}, legend: {orientation: "h", y: -0.2},
+    hovermode: "closest"}, layout);
+  if (lay.title && lay.title.text) lay.title = Object.assign({x: 0.01, xanchor: "left", font: {size: 14}}, lay.title);
+  Plotly.react(div, traces, lay, PLOT_CFG);
   div.dataset.points = String(traces.reduce((n, t) => n + (t.x ? t.x.length : 0), 0));
   div.dataset.rendered = "1";
 }
@@ -104,7 +106,7 @@ async function pageStudy() {
     <section class="card" id="doe-card" hidden><h2>Evaluated design points (DOE map)</h2><div class="plot tall" id="plot-doe"></div></section>
     <section class="card" id="evals-card"><h2>High-fidelity evaluations</h2>
       <p class="muted">Click a row: its time series and PSDs, HF beside the study's DFSM at the same point and load case.</p>
-      <table id="evals"><thead></thead><tbody></tbody></table>
+      <div class="scroll"><table id="evals"><thead></thead><tbody></tbody></table></div>
       <div id="series-panel"></div></section>`;
   const state = {iterations: [], lastSeq: 0, study: null, evals: [], selected: null};
 
@@ -379,7 +381,7 @@ async function pageModel() {
       <td>${esc(osc.join("  "))}</td><td class="num">${fmt(b.solve_s)}</td></tr>`));
   }
   plot("plot-modes", [{type: "scatter", mode: "markers", x: mf.x, y: mf.y, name: "modes", text: mf.z.map(z => `damping ${fmt(z, 3)}`),
-                       marker: {size: 11, color: mf.z, colorscale: "RdYlGn", cmin: 0, cmax: 0.3, showscale: true, colorbar: {title: {text: "damping [-]"}}}}],
+                       marker: {size: 11, color: mf.z, colorscale: [[0, "#b3261e"], [0.5, "#f2c14e"], [1, "#1e7d32"]], cmin: 0, cmax: 0.3, showscale: true, colorbar: {title: {text: "damping [-]"}}}}],
        {title: {text: "Oscillatory modes per bin"}, xaxis: {title: {text: "bin mean wind [m/s]"}}, yaxis: {title: {text: "frequency [Hz]"}, type: "log"}});
   plot("plot-eigs", [{type: "scatter", mode: "markers", x: ev.x, y: ev.y, text: ev.t, name: "eigenvalues", marker: {size: 7}}],
        {title: {text: "Eigenvalues of A per bin (stable: left of the dashed line)"}, xaxis: {title: {text: "Re [1/s]"}}, yaxis: {title: {text: "Im [rad/s]"}},
