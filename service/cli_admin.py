@@ -446,6 +446,8 @@ def optimum_table(opt: dict, *, title: str, objectives=(), extra=()):
     from rich.markup import escape
     from rich.table import Table
 
+    from dfsm_core.units import label
+
     feasible = bool(opt.get("feasible"))
     head = "optimum" if feasible else "best INFEASIBLE point (no feasible point found)"
     table = Table(title=escape(f"{head} of {title}"), show_header=True)
@@ -463,12 +465,12 @@ def optimum_table(opt: dict, *, title: str, objectives=(), extra=()):
     for k, v in (opt.get("x") or {}).items():
         flag = f" (at {bounds[k]} bound)" if k in bounds and bounds[k] in ("lower", "upper") else (
             " (at a bound)" if k in bounds else "")
-        table.add_row(escape(k + flag), _fmt(v), _fmt(bx.get(k)) if bx else "-")
-    names = [f"{o.name} ({o.sense})" for o in objectives] or ["objective"]
+        table.add_row(escape(label(k) + flag), _fmt(v), _fmt(bx.get(k)) if bx else "-")
+    names = [f"{label(o.name)} ({o.sense})" for o in objectives] or ["objective"]
     for n in names:
         table.add_row(escape(f"objective {n}"), _fmt(opt.get("objective")), _fmt(base.get("objective")))
     for k, v in (opt.get("constraints") or {}).items():
-        table.add_row(escape(f"constraint {k}"), _fmt(v), _fmt((base.get("constraints") or {}).get(k)))
+        table.add_row(escape(f"constraint {label(k)}"), _fmt(v), _fmt((base.get("constraints") or {}).get(k)))
     table.add_row("feasible", "yes" if feasible else "NO", ("yes" if base.get("feasible") else "no") if base else "-")
     imp = opt.get("improvement")
     table.add_row("improvement over x0", "-" if imp is None else f"{100 * imp:+.2f} %", "")

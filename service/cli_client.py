@@ -115,7 +115,14 @@ def _show_optimum(url: str, key: str, study_id: int, as_json: bool) -> dict:
     if as_json:
         print(json.dumps(opt))
     else:
-        out.print(optimum_table(opt, title=f"study {study_id} (fidelity {opt.get('fidelity')})"))
+        from types import SimpleNamespace
+
+        st = _json(url, key, "GET", f"/v1/studies/{study_id}")
+        objs = [SimpleNamespace(name=o if isinstance(o, str) else o.get("name"),
+                                sense="min" if isinstance(o, str) else o.get("sense", "min"))
+                for o in (st.get("spec") or {}).get("objectives") or []]
+        out.print(optimum_table(opt, title=f"study {study_id} ({st['name']}, fidelity {opt.get('fidelity')})",
+                                objectives=objs))
         print(f"optimum: {json.dumps(opt['x'])}")
     return opt
 

@@ -58,3 +58,26 @@ def test_demo_study_runs_without_shared_data(tmp_path):
     assert res["status"] == "done", res
     assert res["hf_rows"] >= 1
     assert set(res["optimum"]["x"]) == {"omega_pc", "zeta_pc", "Fl_Kp", "ptfm_freq"}
+
+
+def test_every_example_builds_without_shared_data(tmp_path):
+    """Every example study validates and builds its evaluator (default turbine included) in the
+    bare clone: what the Docker image, which ships no reference data, runs."""
+    clone = _clone(tmp_path / "clone")
+    code = (
+        "import dataclasses, glob, json\n"
+        "from dfsm_core.studies import build_study, load_study\n"
+        "out = {}\n"
+        "for p in sorted(glob.glob('examples/*.yaml')):\n"
+        "    spec = load_study(p)\n"
+        "    # the evaluator without its DFSM fit (that is an HF run): template, rotor table, backend\n"
+        "    _, ev, _ = build_study(dataclasses.replace(spec, fidelity='high', kind='controller'))\n"
+        "    out[p] = str(ev.template.path)\n"
+        "print(json.dumps(out))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=clone, env=_env(clone), capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    built = json.loads(r.stdout.strip().splitlines()[-1])
+    assert len(built) >= 5, built
+    templates = {v for v in built.values() if v}
+    assert templates and all(t.startswith(str(clone / "dfsm_core" / "data")) for t in templates), built
