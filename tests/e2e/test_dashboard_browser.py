@@ -69,6 +69,7 @@ def service(tmp_path, monkeypatch):
         monkeypatch.delenv(var, raising=False)
     url = f"sqlite:///{tmp_path / 'dfsm.db'}"
     upgrade(url)
+    monkeypatch.setenv("DFSM_BROWSER_TEST_DB", url)
     settings = Settings(database_url=url, artifact_dir=tmp_path / "artifacts", api_key_pepper="p" * 40)
     app = create_app(settings)
     with session_scope(app.state.db.sessions) as s:
@@ -108,6 +109,40 @@ def browser(tmp_path):
     drv.quit()
 
 
+@pytest.fixture
+def seeded_ccd(service):
+    """A done ccd study of team acme with 3 front and 2 dominated points: (id, 3, 2)."""
+    from service.db import repository as repo
+    from service.db.session import make_engine, make_session_factory, session_scope
+
+    base, key = service
+    h = {"Authorization": f"Bearer {key}"}
+    team_id = httpx.get(base + "/v1/teams/me", headers=h).json()["id"]
+    url = os.environ["DFSM_BROWSER_TEST_DB"]
+    engine = make_engine(url)
+    try:
+        with session_scope(make_session_factory(engine)) as s:
+            spec = {"name": "ccd_seeded", "kind": "ccd", "fidelity": "multi",
+                    "variables": [{"name": "omega_pc", "lower": 0.1, "upper": 0.3, "x0": 0.18}],
+                    "objectives": [{"name": "del_t", "sense": "min"}, {"name": "gen_speed_std", "sense": "min"}],
+                    "constraints": [], "optimizer": {}}
+            st = repo.create_study(s, team_id, "ccd_seeded", "ccd", "multi", spec)
+            pts = [{"label": f"s={d} w={w}", "x": {"omega_pc": 0.1 + 0.05 * w, "column_spacing": d},
+                    "objectives": {"del_t": 1e8 - 1e7 * w, "gen_speed_std": 0.03 + 0.01 * w},
+                    "design": d, "on_front": on}
+                   for d, w, on in ((51.75, 0, True), (51.75, 1, True), (58.0, 2, True), (45.0, 0, False),
+                                    (45.0, 1, False))]
+            for p in pts[3:]:
+                p["objectives"] = {"del_t": 1.2e8, "gen_speed_std": 0.06}
+            repo.replace_pareto_points(s, st.id, [{k: p[k] for k in ("label", "x", "objectives")} for p in pts if p["on_front"]])
+            st.progress = {"phase": "done", "message": "seeded", "ccd": {"points": pts, "plant_variable": "column_spacing"}}
+            repo.set_study_status(s, st.id, "done")
+            sid = st.id
+    finally:
+        engine.dispose()
+    return sid, 3, 2
+
+
 def _shot(drv, tmp_path, name: str) -> Path:
     """A full-page screenshot (the window is resized to the page's height first)."""
     h = drv.execute_script("return Math.max(document.body.scrollHeight, 1000)")
@@ -143,7 +178,7 @@ def _points(drv, plot_id: str) -> list[int]:
         plot_id)
 
 
-def test_dashboard_in_headless_chromium(service, browser, tmp_path):
+def test_dashboard_in_headless_chromium(service, browser, seeded_ccd, tmp_path):
     base, key = service
     h = {"Authorization": f"Bearer {key}"}
     r = httpx.post(base + "/v1/studies", content=STUDY.encode(), headers={**h, "Content-Type": "application/yaml"})
@@ -228,6 +263,15 @@ def test_dashboard_in_headless_chromium(service, browser, tmp_path):
     assert stability.endswith("stable") and "NOT stable" not in stability
     _shot(drv, tmp_path, "06_model")
 
+    # a ccd study's Pareto front (a finished one, written as the control loop writes it)
+    cid, front, dominated = seeded_ccd
+    drv.get(f"{base}/ui/studies/{cid}")
+    _wait(drv, "var p = document.getElementById('plot-pareto'); return p && p.dataset.rendered === '1'")
+    assert sorted(_points(drv, "plot-pareto")) == sorted([dominated, front])
+    assert len(drv.find_elements("css selector", "#pareto-table tbody tr")) == front
+    assert drv.find_element("id", "history-card").get_attribute("hidden") is not None
+    _shot(drv, tmp_path, "08_pareto")
+
     # the API docs render from local assets too
     drv.get(base + "/docs")
     _wait(drv, "return document.querySelectorAll('.opblock').length > 10")
@@ -239,4 +283,4 @@ def test_dashboard_in_headless_chromium(service, browser, tmp_path):
         names = drv.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
         assert names and all(n.startswith(base) for n in names), names
     shots = sorted(p.name for p in (tmp_path / "screenshots").glob("*.png"))
-    assert len(shots) == 7, shots
+    assert len(shots) == 8, shots

@@ -17,7 +17,7 @@ function fmt(v, digits) {
   if (typeof v === "number") {
     if (!isFinite(v)) return "-";
     const a = Math.abs(v);
-    if (a !== 0 && (a >= 1e5 || a < 1e-3)) return v.toExponential(digits || 4);
+    if (a !== 0 && (a >= 1e5 || a < 1e-3)) return Number(v.toPrecision(digits || 5)).toExponential();
     return Number(v.toPrecision(digits || 6)).toString();
   }
   return String(v);
@@ -149,6 +149,7 @@ function iterSeries(its, role, fid, pick) {
 }
 
 function drawHistory(s, its) {
+  if (s.kind === "ccd") { document.getElementById("history-card").hidden = true; return; }
   const on = objName(s.spec), cons = s.spec.constraints || [];
   const tr = [];
   const styles = {"center|high": {name: "HF at centre", mode: "lines+markers"},
@@ -260,7 +261,13 @@ async function drawPareto(s) {
   const front = body.data.slice().sort((p, q) => p.objectives[a] - q.objectives[a]);
   tr.push({type: "scatter", mode: "lines+markers", name: "Pareto front", x: front.map(p => p.objectives[a]), y: front.map(p => p.objectives[b]),
            marker: {size: 11, color: "#0b6e99"}, text: front.map(p => p.label), line: {shape: "hv"}});
-  plot("plot-pareto", tr, {title: {text: `${body.count} points on the combined front`}, xaxis: {title: {text: label(a)}}, yaxis: {title: {text: label(b)}}});
+  plot("plot-pareto", tr, {title: {text: `${body.count} points on the combined front` + (all.length ? `, ${all.length} dominated` : "")},
+                           xaxis: {title: {text: label(a)}}, yaxis: {title: {text: label(b)}}});
+  const xs = [...new Set(front.flatMap(p => Object.keys(p.x || {})))];
+  card.appendChild(el(`<div class="scroll"><table id="pareto-table"><thead><tr><th>label</th>${xs.map(x => `<th class="num">${esc(label(x))}</th>`).join("")}
+    ${names.map(n => `<th class="num">${esc(label(n))}</th>`).join("")}</tr></thead><tbody>${front.map(p => `<tr><td>${esc(p.label)}</td>
+    ${xs.map(x => `<td class="num">${fmt((p.x || {})[x])}</td>`).join("")}${names.map(n => `<td class="num">${fmt(p.objectives[n])}</td>`).join("")}</tr>`).join("")}
+    </tbody></table></div>`));
 }
 
 async function drawEvaluations(s, state) {
