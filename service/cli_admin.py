@@ -324,7 +324,7 @@ def run(
 
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-    from dfsm_core.studies import load_study
+    from dfsm_core.studies import FileAccess, load_study
 
     from .artifacts import ArtifactStore
     from .db import repository as repo
@@ -355,7 +355,8 @@ def run(
             except repo.NotFound:
                 t = repo.create_team(s, team)
                 created = True
-            study = svc.submit_study(s, t.id, spec.to_dict())
+            study = svc.submit_study(s, t.id, spec.to_dict(), artifacts=ArtifactStore(settings.artifact_dir),
+                                       settings=settings, files=FileAccess())  # the user's own files
             study_id, team_id = study.id, t.id
         err.print(f"study {study_id} of team {team!r}{' (team created)' if created else ''} in "
                   f"{redact_url(settings.database_url)}", highlight=False)

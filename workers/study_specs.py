@@ -13,7 +13,6 @@
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -29,16 +28,19 @@ SUPPORTED_KINDS = ("controller", "ccd")
 PLANNED_KINDS = ("controller",)
 
 
-def parse_spec(d: Any, base_dir: str | Path | None = None):
-    """:class:`dfsm_core.studies.StudySpec` of a document; raises ``StudySpecError`` (a ``ValueError``)."""
+def parse_spec(d: Any, base_dir: str | Path | None = None, **context: Any):
+    """:class:`dfsm_core.studies.StudySpec` of a document; raises ``StudySpecError`` (a ``ValueError``).
+
+    ``context``: ``files`` and ``limits`` of :meth:`~dfsm_core.study_spec.StudySpec.from_dict`
+    (a stored spec was checked at submit: it is re-read with neither)."""
     from dfsm_core.studies import StudySpec
 
-    return StudySpec.from_dict(d, base_dir=base_dir)
+    return StudySpec.from_dict(d, base_dir=base_dir, **context)
 
 
-def normalize_spec(d: Any, base_dir: str | Path | None = None) -> dict:
+def normalize_spec(d: Any, base_dir: str | Path | None = None, **context: Any) -> dict:
     """Validated, normalized JSON form of a spec (what a study row stores)."""
-    spec = parse_spec(d, base_dir)
+    spec = parse_spec(d, base_dir, **context)
     return spec.to_dict()
 
 
@@ -97,9 +99,9 @@ def plan_from_spec(spec: Mapping[str, Any], model_path: str | Path | None = None
     build_spec = s
     if needs_fit:
         if model_path is None:
-            build_spec = dataclasses.replace(s, fidelity="high")  # the evaluator without a DFSM
+            build_spec = s.replace(fidelity="high")  # the evaluator without a DFSM
         else:
-            build_spec = dataclasses.replace(s, dfsm=DFSMSpec(model=Path(model_path), build=None))
+            build_spec = s.replace(dfsm=DFSMSpec(model=Path(model_path), build=None))
     try:
         problem, evaluator, x0 = build_study(build_spec)
     except (StudyError, ValueError) as exc:
