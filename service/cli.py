@@ -324,7 +324,7 @@ def example_data(
         print(p)
 
 
-spec_app = typer.Typer(no_args_is_help=True, help="The study specification (the YAML of `dfsm run`, the spec of "
+spec_app = typer.Typer(rich_markup_mode=None, no_args_is_help=True, help="The study specification (the YAML of `dfsm run`, the spec of "
                                                    "POST /v1/studies).")
 app.add_typer(spec_app, name="spec")
 

@@ -100,8 +100,10 @@ def compare(
         print(json.dumps(doc))
         return
     table = Table(title=f"surrogates fitted on {len(train)} runs, replayed on {len(valid)} runs with {controller}")
+    from rich.markup import escape
+
     for col in TABLE_COLUMNS:
-        table.add_column(col, justify="right")
+        table.add_column(escape(col), justify="right")  # "[deg]", "[rpm]" are units, not markup
     for row in table_rows(doc):
         table.add_row(*row)
     out.print(table)
