@@ -19,6 +19,22 @@ MAX_YAML_BYTES = 1 << 20
 _PATHS = ("/v1/studies", "/v1/studies/")
 
 
+def _loader():
+    """``yaml.SafeLoader`` without aliases: ``*ref`` nodes could make a small body expand to an
+    exponentially large document (a study file has no use for them)."""
+    import yaml
+
+    class NoAliasLoader(yaml.SafeLoader):
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.events.AliasEvent):
+                ev = self.peek_event()
+                raise yaml.composer.ComposerError(None, None, "YAML aliases (*name) are not allowed in a study",
+                                                  ev.start_mark)
+            return super().compose_node(parent, index)
+
+    return NoAliasLoader
+
+
 async def _answer(send, code: int, detail: str) -> None:
     body = json.dumps({"detail": detail}).encode()
     await send({"type": "http.response.start", "status": code,
@@ -52,7 +68,7 @@ class YamlBodyMiddleware:
         import yaml
 
         try:
-            doc = yaml.safe_load(b"".join(chunks).decode("utf-8"))
+            doc = yaml.load(b"".join(chunks).decode("utf-8"), Loader=_loader())  # noqa: S506 - a SafeLoader
         except (yaml.YAMLError, UnicodeDecodeError) as exc:
             return await _answer(send, 422, f"body: not valid YAML ({' '.join(str(exc).split())})")
         if not isinstance(doc, dict):

@@ -151,6 +151,9 @@ def test_yaml_body_errors_name_the_body(dfsm):
     h = {**dfsm.team.headers, "Content-Type": "application/yaml"}
     bad = httpx.post(dfsm.url + "/v1/studies", content=b"name: [unclosed", headers=h)
     assert bad.status_code == 422 and bad.json()["detail"].startswith("body: not valid YAML")
+    bomb = b"a: &a [x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\nc: [*b, *b, *b, *b, *b]\n"
+    refused = httpx.post(dfsm.url + "/v1/studies", content=bomb, headers=h)
+    assert refused.status_code == 422 and "aliases" in refused.json()["detail"], "no alias expansion"
     scalar = httpx.post(dfsm.url + "/v1/studies", content=b"just text", headers=h)
     assert scalar.status_code == 422 and "must be a mapping" in scalar.json()["detail"]
     field = httpx.post(dfsm.url + "/v1/studies", content=TINY.replace("lower: 0.1, upper: 0.3",
