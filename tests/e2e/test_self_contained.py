@@ -65,13 +65,13 @@ def test_every_example_builds_without_shared_data(tmp_path):
     bare clone: what the Docker image, which ships no reference data, runs."""
     clone = _clone(tmp_path / "clone")
     code = (
-        "import dataclasses, glob, json\n"
+        "import glob, json\n"
         "from dfsm_core.studies import build_study, load_study\n"
         "out = {}\n"
         "for p in sorted(glob.glob('examples/*.yaml')):\n"
         "    spec = load_study(p)\n"
         "    # the evaluator without its DFSM fit (that is an HF run): template, rotor table, backend\n"
-        "    _, ev, _ = build_study(dataclasses.replace(spec, fidelity='high', kind='controller'))\n"
+        "    _, ev, _ = build_study(spec.replace(fidelity='high', kind='controller'))\n"
         "    out[p] = str(ev.template.path)\n"
         "print(json.dumps(out))\n")
     r = subprocess.run([sys.executable, "-c", code], cwd=clone, env=_env(clone), capture_output=True, text=True,
