@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -31,11 +32,15 @@ from dfsm_core.baselines.lstm import TORCH_MISSING, torch_available
 from dfsm_core.control.rosco import RoscoController
 from dfsm_core.io import read_run
 
-KEYS = ("fit_s", "sim_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw", "twr_bs_my_rms_mnm",
+KEYS = ("fit_s", "fit_cpu_s", "sim_ms_per_case", "sim_cpu_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw", "twr_bs_my_rms_mnm",
         "del_rel_err", "failed", "cases")
 #: Lower is better for these (what "a baseline wins" is judged on).
-JUDGED = ("fit_s", "sim_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw",
+JUDGED = ("fit_s", "fit_cpu_s", "sim_ms_per_case", "sim_cpu_ms_per_case", "pitch_rms_deg", "gen_speed_rms_rpm", "gen_power_rms_mw",
           "twr_bs_my_rms_mnm", "del_rel_err", "failed")
+
+
+def _rounded(d: dict) -> dict:
+    return {k: (round(v, 4) if isinstance(v, float) else _rounded(v) if isinstance(v, dict) else v) for k, v in d.items()}
 
 
 def _factory(discon: Path):
@@ -44,7 +49,7 @@ def _factory(discon: Path):
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--epochs", type=int, default=100, help="LSTM training epochs")
+    ap.add_argument("--epochs", type=int, default=100, help="LSTM training epochs (default: LSTMOptions' 100)")
     ap.add_argument("--no-doe", action="store_true", help="validate on the three openfast/ seed-3 runs only")
     ap.add_argument("--plot", type=Path, default=Path("out/baselines.png"), help="error-vs-time figure")
     ap.add_argument("--summary", type=Path, default=None, help="write the full result (per run) as JSON")
@@ -111,9 +116,11 @@ def main(argv=None) -> dict:
             row["fit_failed"] = e["fit_failed"]
         row["engine"] = ",".join(e.get("engines", []))
         if "open_loop" in e:
-            row["open_loop_gen_speed_rms_rpm"] = e["open_loop"].get("gen_speed_rms_rpm")
-            row["open_loop_failed"] = e["open_loop"].get("failed")
-        out[kind] = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
+            ol = e["open_loop"]
+            row["open_loop"] = {k: ol.get(k) for k in ("sim_ms_per_case", "sim_cpu_ms_per_case", "gen_speed_rms_rpm", "gen_power_rms_mw",
+                                                       "twr_bs_my_rms_mnm", "ptfm_pitch_rms_deg", "del_rel_err",
+                                                       "failed")}
+        out[kind] = _rounded(row)
     dfsm = out.get("dfsm", {})
     wins = []
     for kind in ("n4sid", "lstm"):
@@ -121,9 +128,14 @@ def main(argv=None) -> dict:
             a, b = out.get(kind, {}).get(k), dfsm.get(k)
             if a is not None and b is not None and a < b:
                 wins.append(f"{kind} {k}")
+        for k, a in out.get(kind, {}).get("open_loop", {}).items():
+            b = dfsm.get("open_loop", {}).get(k)
+            if a is not None and b is not None and a < b:
+                wins.append(f"{kind} open_loop {k}")
     out["baseline_wins"] = wins
     out["validation_runs"] = len(valid)
     out["plot"] = result["plot"]
+    out["load_average"] = [round(v, 2) for v in os.getloadavg()]
     print(json.dumps(out))
     return out
 

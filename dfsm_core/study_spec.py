@@ -2,7 +2,7 @@
 
 :class:`StudySpec` is both the schema (``StudySpec.model_json_schema()``, in the OpenAPI
 document and printed by ``dfsm spec schema``) and the validated, frozen object the rest of the
-code reads (``spec.load_cases.duration``, ``spec.optimizer.stage_options()``...). Every error
+code reads (``spec.load_cases.duration``, ``spec.optimizer.trust_region_options()``...). Every error
 is a :class:`StudySpecError` whose message starts with the path of the offending field
 (``variables[1].lower: ...``, ``objectives[0]: unknown metric ...``) and names the allowed
 values or the limit.
@@ -139,7 +139,6 @@ class SpecLimits:
     max_iter: Optional[int] = 500
     max_variables: Optional[int] = 16
     max_designs: Optional[int] = 12
-    max_stages: Optional[int] = 8
 
     @classmethod
     def none(cls) -> "SpecLimits":
@@ -831,10 +830,14 @@ class DFSMUpdateSpec(DFSMBuildSpec):
     prior_weight: NonNegNum = _unit("-", "Ridge pull towards the nominal model", default=1e-2)
 
 
+#: Largest row id (the database's 32-bit integer keys).
+_MAX_ID = 2**31 - 1
+
+
 class DFSMSpec(_Spec):
     """The low-fidelity model: a stored model (by id), a model file, or a build on HF runs."""
 
-    model_id: Optional[int] = Field(None, ge=1, description="A done model of the team (POST /v1/models, or one a "
+    model_id: Optional[int] = Field(None, ge=1, le=_MAX_ID, description="A done model of the team (POST /v1/models, or one a "
                                                             "study fitted); the service only.")
     model: Optional[Path] = Field(None, description="A .dfsm.npz file (the local dfsm run, or a path under the "
                                                     "server's allowed folders).")
@@ -848,8 +851,8 @@ class DFSMSpec(_Spec):
             return v
         if isinstance(v, bool) or not isinstance(v, int):
             raise ValueError(f"must be an integer (the id of one of the team's models); got {_short(v)}")
-        if v < 1:
-            raise ValueError(f"must be >= 1 (the id of one of the team's models); got {v}")
+        if not 1 <= v <= _MAX_ID:
+            raise ValueError(f"must be an id from 1 to {_MAX_ID} (the id of one of the team's models); got {v}")
         return v
 
     @field_validator("model", mode="before")
@@ -999,6 +1002,14 @@ class ControllerSpec(_Spec):
     low: Annotated[Literal["fast", "rosco"], _choice(("fast", "rosco"))] = Field(
         "fast", description="Controller at low fidelity: fast (vectorized FastRosco) or rosco (compiled library).")
 
+    @field_validator("dt")
+    @classmethod
+    def _dt_limit(cls, v: Optional[float], info: ValidationInfo) -> Optional[float]:
+        lim = _limits(info).min_dt
+        if v is not None and lim is not None and v < lim:
+            raise ValueError(f"{v:g} s is below the limit of {lim:g} s (server setting DFSM_SPEC_MIN_DT)")
+        return v
+
     @field_validator("template", mode="before")
     @classmethod
     def _template(cls, v: Any, info: ValidationInfo) -> Any:
@@ -1097,20 +1108,18 @@ class OptimizerSpec(_Spec):
     """Driver options.
 
     ``method`` and ``single`` (:class:`SingleFidelityOptions` fields) for fidelity
-    ``low``/``high``; for ``multi`` either ``trust_region`` (one :class:`TrustRegionOptions`
-    dict) or ``stages`` (a list of them, run by
-    :func:`~dfsm_core.studies.run_multifidelity_stages`), ``max_hf`` (budget of distinct HF
-    points over the stages) and ``subproblem``.
+    ``low``/``high``; for ``multi`` ``trust_region`` (:class:`TrustRegionOptions` fields of
+    the first-order consistent trust region), ``max_hf`` (budget of distinct HF points, the
+    same as ``trust_region.max_hf``; reaching it is ``converged: false``) and ``subproblem``.
+    The former ``stages`` (a staged workaround) are refused with a message.
     """
 
     method: Annotated[Literal[SINGLE_METHODS], _choice(SINGLE_METHODS)] = Field(  # type: ignore[valid-type]
         "COBYQA", description="Single-fidelity method (fidelity low / high): " + ", ".join(SINGLE_METHODS) + ".")
     single: SingleOptions = Field(default_factory=dict, description="SingleFidelityOptions fields (low / high).")
-    trust_region: TrustRegionFields = Field(default_factory=dict, description="TrustRegionOptions fields (multi, "
-                                                                              "one stage).")
-    stages: tuple[TrustRegionFields, ...] = Field((), description="TrustRegionOptions of each stage (multi), each "
-                                                                  "from the previous stage's best point.")
-    max_hf: Optional[int] = Field(None, ge=1, description="Budget of distinct HF points over the stages.")
+    trust_region: TrustRegionFields = Field(default_factory=dict, description="TrustRegionOptions fields (multi).")
+    max_hf: Optional[int] = Field(None, ge=1, description="Budget of distinct HF points (multi: reaching it is "
+                                                          "converged false).")
     subproblem: SubproblemSpec = Field(default_factory=SubproblemSpec, description="Subproblem solver (multi).")
 
     @field_validator("single", mode="before")
@@ -1122,27 +1131,6 @@ class OptimizerSpec(_Spec):
     @classmethod
     def _tr(cls, v: Any, info: ValidationInfo) -> dict:
         return _options(TrustRegionOptions, info)(v)
-
-    @field_validator("stages", mode="before")
-    @classmethod
-    def _stages(cls, v: Any, info: ValidationInfo) -> tuple:
-        if v is None:
-            return ()
-        if not isinstance(v, (list, tuple)):
-            raise ValueError("must be a list of trust-region option mappings")
-        lim = _limits(info).max_stages
-        if lim is not None and len(v) > lim:
-            raise ValueError(f"{len(v)} stages is above the limit of {lim} (server setting DFSM_SPEC_MAX_STAGES)")
-        check = _options(TrustRegionOptions, info)
-        out = []
-        for i, st in enumerate(v):
-            try:
-                out.append(check(st))
-            except _At as exc:
-                raise _At(f"[{i}].{exc.sub}", exc.msg) from None
-            except ValueError as exc:
-                raise _At(f"[{i}]", str(exc)) from None
-        return tuple(out)
 
     @field_validator("max_hf", mode="before")
     @classmethod
@@ -1158,10 +1146,18 @@ class OptimizerSpec(_Spec):
     def _sub(cls, v: Any) -> Any:
         return {} if v is None else v
 
+    @classmethod
+    def _pre(cls, d: Any, info: ValidationInfo) -> Any:
+        if isinstance(d, Mapping) and "stages" in d:
+            raise _At("stages", "was removed: the multi-fidelity trust region is one first-order consistent "
+                                "method now; give its options in optimizer.trust_region")
+        return d
+
     @model_validator(mode="after")
-    def _one_of(self) -> "OptimizerSpec":
-        if self.stages and self.trust_region:
-            raise _At("stages", "give trust_region or stages, not both")
+    def _one_budget(self) -> "OptimizerSpec":
+        tr = self.trust_region.get("max_hf")
+        if self.max_hf is not None and tr is not None and tr != self.max_hf:
+            raise _At("max_hf", f"differs from optimizer.trust_region.max_hf ({tr}); give one")
         return self
 
     def single_options(self) -> SingleFidelityOptions:
@@ -1169,14 +1165,11 @@ class OptimizerSpec(_Spec):
         return SingleFidelityOptions.from_dict(self.single)
 
     def trust_region_options(self) -> TrustRegionOptions:
-        """:class:`TrustRegionOptions` of this spec (single stage)."""
-        return TrustRegionOptions.from_dict(self.trust_region)
-
-    def stage_options(self) -> list[TrustRegionOptions]:
-        """Options of every stage (the single ``trust_region`` stage when no stages are given)."""
-        if self.stages:
-            return [TrustRegionOptions.from_dict(dict(st)) for st in self.stages]
-        return [self.trust_region_options()]
+        """:class:`TrustRegionOptions` of this spec (``max_hf`` included)."""
+        tr = dict(self.trust_region)
+        if self.max_hf is not None:
+            tr["max_hf"] = self.max_hf
+        return TrustRegionOptions.from_dict(tr)
 
     def solver(self) -> Callable[..., Any]:
         """The subproblem solver."""
@@ -1280,7 +1273,15 @@ class StudySpec(_Spec):
                                   "description": "A study: one controller optimization (kind controller) or one "
                                                  "nested control co-design sweep (kind ccd) at one fidelity."})
 
-    name: Text = Field("study", description="Study name (default: the file's name, or 'study').")
+    name: Text = Field("study", json_schema_extra={"maxLength": 200}, description="Study name, at most 200 characters (default: the "
+                                                            "file's name, or 'study').")
+
+    @field_validator("name")
+    @classmethod
+    def _name_length(cls, v: str) -> str:
+        if len(v) > 200:
+            raise ValueError(f"must be at most 200 characters; got {len(v)}")
+        return v
     kind: Annotated[Literal[KINDS], _choice(KINDS)] = Field(  # type: ignore[valid-type]
         "controller", description="controller (one objective) or ccd (weighted-sum sweep over plant designs).")
     fidelity: Annotated[Literal[STUDY_FIDELITIES], _choice(STUDY_FIDELITIES)] = Field(  # type: ignore[valid-type]
@@ -1447,8 +1448,7 @@ class StudySpec(_Spec):
             out["dfsm"] = {"build": self.dfsm.build.to_dict() if self.dfsm.build is not None else None}
         opt = self.optimizer
         out["optimizer"] = {"method": opt.method, "single": dict(opt.single), "trust_region": dict(opt.trust_region),
-                            "stages": [dict(st) for st in opt.stages], "max_hf": opt.max_hf,
-                            "subproblem": opt.subproblem.to_dict()}
+                            "max_hf": opt.max_hf, "subproblem": opt.subproblem.to_dict()}
         if self.ccd is not None:
             out["ccd"] = self.ccd.model_dump(mode="json")
         return json.loads(json.dumps(out))

@@ -426,9 +426,10 @@ def run(
 
     Console().print(optimum_table(opt, title=f"study {study_id} ({spec.name}, fidelity {spec.fidelity}, team "
                                              f"{team!r})", objectives=spec.objectives,
-                                  extra=[("HF rows (cached)", f"{len(rows)} ({cached})"),
+                                  converged=_converged_text(opt, spec), extra=[("HF rows (cached)", f"{len(rows)} ({cached})"),
                                          ("wall time [s]", f"{wall:.1f}")]))
     print(f"optimum: {json.dumps(opt['x'])}")
+    print(f"converged: {_converged_text(opt, spec)}")
     print(f"objective: {opt.get('objective')}  status {opt.get('status')}: {opt.get('message')}")
     if infeasible:
         err.print(f"study {study_id}: no feasible point found (max scaled violation "
@@ -440,7 +441,7 @@ def run(
 EXIT_INFEASIBLE = 3
 
 
-def optimum_table(opt: dict, *, title: str, objectives=(), extra=()):
+def optimum_table(opt: dict, *, title: str, objectives=(), extra=(), converged: Optional[str] = None):
     """The optimum as a rich table (``dfsm run``, ``dfsm optimum``): the point, objective and
     constraints, feasibility, convergence (when the result says), variables at a bound, the x0
     baseline and the relative improvement. An infeasible result is titled as such."""
@@ -475,14 +476,29 @@ def optimum_table(opt: dict, *, title: str, objectives=(), extra=()):
     table.add_row("feasible", "yes" if feasible else "NO", ("yes" if base.get("feasible") else "no") if base else "-")
     imp = opt.get("improvement")
     table.add_row("improvement over x0", "-" if imp is None else f"{100 * imp:+.2f} %", "")
-    if "converged" in opt:
-        conv = "yes" if opt.get("converged") else "no"
-        table.add_row("converged", escape(conv + (f" - {opt['message']}" if opt.get("message") else "")), "")
+    if converged is None and "converged" in opt:
+        converged = _converged_text(opt, None)
+    if converged is not None:
+        table.add_row("converged", escape(converged), "")
     table.add_row("HF / LF evaluations", f"{opt.get('n_hf')} / {opt.get('n_lf')}", "")
     table.add_row("iterations", str(opt.get("nit")), "")
     for k, v in extra:
         table.add_row(escape(k), escape(str(v)), "")
     return table
+
+
+def _converged_text(opt: dict, spec) -> str:
+    """``yes``, or ``no - <reason>`` (a budget stop: ``no - HF budget of N reached``)."""
+    if opt.get("converged"):
+        return "yes"
+    msg = str(opt.get("message") or "")
+    if opt.get("status") == 5 and opt.get("fidelity") == "multi":
+        opt_spec = getattr(spec, "optimizer", None)
+        budget = (getattr(opt_spec, "max_hf", None) or (getattr(opt_spec, "trust_region", None) or {}).get("max_hf")
+                  if opt_spec is not None else None)
+        return f"no - HF budget of {budget if budget is not None else opt.get('n_hf')} reached"
+    reason = msg[len("not converged: "):] if msg.startswith("not converged: ") else msg
+    return f"no - {reason}" if reason else "no"
 
 
 def _print_front(study_id: int, spec, front: dict, wall: float) -> None:
@@ -496,12 +512,17 @@ def _print_front(study_id: int, spec, front: dict, wall: float) -> None:
     pts = [p for p in front["points"] if p["on_front"]]
     table = Table(title=f"Pareto front of study {study_id} ({spec.name}): {len(pts)} of {len(front['points'])} "
                         f"points, {wall:.1f} s")
-    for col in [front["plant_variable"]] + [v.name for v in spec.variables] + names:
+    for col in [front["plant_variable"]] + [v.name for v in spec.variables] + names + ["converged"]:
         table.add_column(col, justify="right")
     for p in pts:
+        conv = p.get("converged")
         table.add_row(_fmt(p["design"]), *[_fmt(p["x"].get(v.name)) for v in spec.variables],
-                      *[_fmt(p["objectives"].get(n)) for n in names])
+                      *[_fmt(p["objectives"].get(n)) for n in names],
+                      "yes" if conv else ("?" if conv is None else "no"))
     Console().print(table)
+    for p in pts:
+        if p.get("converged") is False:
+            print(f"not converged: {p['label']}: {p.get('message')}")
     best = front.get("best_design_index")
     if best is not None:
         print(f"best design: {front['plant_variable']} = {front['designs'][best]}")

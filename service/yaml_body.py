@@ -35,11 +35,10 @@ def _loader():
     return NoAliasLoader
 
 
-async def _answer(send, code: int, detail: str) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    await send({"type": "http.response.start", "status": code,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
-    await send({"type": "http.response.body", "body": body})
+async def _answer(scope, receive, send, code: int, detail: str) -> None:
+    from .problems import problem_response
+
+    await problem_response(code, detail, field="body")(scope, receive, send)
 
 
 class YamlBodyMiddleware:
@@ -61,7 +60,7 @@ class YamlBodyMiddleware:
             chunk = msg.get("body", b"")
             size += len(chunk)
             if size > MAX_YAML_BYTES:
-                return await _answer(send, 413, f"body: a YAML study is at most {MAX_YAML_BYTES} bytes")
+                return await _answer(scope, receive, send, 413, f"body: a YAML study is at most {MAX_YAML_BYTES} bytes")
             chunks.append(chunk)
             if not msg.get("more_body"):
                 break
@@ -70,9 +69,9 @@ class YamlBodyMiddleware:
         try:
             doc = yaml.load(b"".join(chunks).decode("utf-8"), Loader=_loader())  # noqa: S506 - a SafeLoader
         except (yaml.YAMLError, UnicodeDecodeError) as exc:
-            return await _answer(send, 422, f"body: not valid YAML ({' '.join(str(exc).split())})")
+            return await _answer(scope, receive, send, 422, f"body: not valid YAML ({' '.join(str(exc).split())})")
         if not isinstance(doc, dict):
-            return await _answer(send, 422, "body: a YAML study must be a mapping (the study file's fields, or "
+            return await _answer(scope, receive, send, 422, "body: a YAML study must be a mapping (the study file's fields, or "
                                             "{spec: ..., name: ...})")
         payload = json.dumps(doc if "spec" in doc else {"spec": doc}, default=str).encode()
         new_headers = [(k, v) for k, v in scope["headers"] if k not in (b"content-type", b"content-length")]

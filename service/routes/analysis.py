@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from ..db import repository as repo
 from ..db.models import DFSMModel, Study, Team
+from ..deps import IdPath
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import finite_or_none
 from .studies import BearerCredentials, current_team
@@ -80,9 +81,9 @@ def _transient(row, default: float) -> float:
 
 
 @router.get("/{evaluation_id}/psd", responses={404: {"model": ErrorPublic}})
-async def read_psd(evaluation_id: int, request: Request, credentials: BearerCredentials,
+async def read_psd(evaluation_id: IdPath, request: Request, credentials: BearerCredentials,
                    signals: Annotated[Optional[str], _SIGNALS] = None,
-                   transient: Annotated[Optional[float], Query(ge=0, description="Seconds dropped first [s] "
+                   transient: Annotated[Optional[float], Query(ge=0, le=1e6, description="Seconds dropped first [s] "
                                                                                "(default: the load case's).")] = None,
                    ) -> dict[str, Any]:
     """Power spectral densities of an HF evaluation's stored time series."""
@@ -116,7 +117,7 @@ def _study_model_path(request: Request, session: Session, study: Study) -> Optio
 
 
 @router.get("/{evaluation_id}/dfsm", responses={404: {"model": ErrorPublic}})
-async def read_dfsm_replay(evaluation_id: int, request: Request, credentials: BearerCredentials,
+async def read_dfsm_replay(evaluation_id: IdPath, request: Request, credentials: BearerCredentials,
                            signals: Annotated[Optional[str], _SIGNALS] = None,
                            every: Annotated[int, Query(ge=1, le=10000, description="Every n-th sample.")] = 1,
                            ) -> dict[str, Any]:

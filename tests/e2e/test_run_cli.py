@@ -73,6 +73,8 @@ def test_dfsm_run_finishes_and_prints_the_optimum(tmp_path, study_file):
     assert "optimum of study 1" in out.stdout and "feasible" in out.stdout
     assert "baseline x0" in out.stdout and "improvement over x0" in out.stdout
     assert "study 1 of team 'local' (team created)" in out.stderr, "the team is named, never hidden"
+    # max_iter: 2 stops the trust region before its convergence test, and the output says so
+    assert "converged: no - iteration limit max_iter=2 reached" in out.stdout, out.stdout
 
     # the same study again: every HF evaluation comes from the database, same optimum
     again = _dfsm(["run", study_file.name, "--json"], tmp_path)
@@ -88,6 +90,17 @@ def test_dfsm_run_finishes_and_prints_the_optimum(tmp_path, study_file):
     expected = (base["objective"] - res["optimum"]["objective"]) / base["objective"]
     assert res["optimum"]["improvement"] == pytest.approx(expected, rel=1e-12)
     assert res["optimum"]["improvement"] >= 0, "the optimum is never worse than x0, which it evaluated"
+    assert res["optimum"]["converged"] is False and isinstance(res["optimum"]["at_bounds"], list)
+
+    # an HF budget: the centre and its 2 FD points fit, the first candidate does not
+    import yaml
+
+    spec = yaml.safe_load(study_file.read_text())
+    spec["optimizer"] = {"trust_region": {"lf_maxiter": 4, "lf_fd_scheme": "forward"}, "max_hf": 3}
+    (tmp_path / "budget.yaml").write_text(yaml.safe_dump(spec))
+    budget = _dfsm(["run", "budget.yaml"], tmp_path)
+    assert budget.returncode == 0, budget.stdout + budget.stderr
+    assert "converged: no - HF budget of 3 reached" in budget.stdout, budget.stdout
 
 
 def test_dfsm_run_of_an_infeasible_study_says_so_and_exits_3(tmp_path):
