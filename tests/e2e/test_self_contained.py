@@ -46,7 +46,7 @@ def test_demo_study_runs_without_shared_data(tmp_path):
     spec = yaml.safe_load((clone / "examples" / "controller_mf.yaml").read_text())
     spec["load_cases"].update({"mean_winds": [14], "duration": 120, "transient": 30})
     spec["dfsm"]["build"]["fit"].update({"transient": 30, "min_duration": 30})
-    spec["optimizer"]["max_hf"] = 2  # x0 and one more point: enough to show it runs
+    spec["optimizer"]["max_hf"] = 5  # x0 and its 4 forward-difference points: enough to show it runs
     (clone / "demo.yaml").write_text(yaml.safe_dump(spec))
 
     out = subprocess.run([sys.executable, "-m", "service.cli", "run", "demo.yaml", "--json"], cwd=clone, env=env,

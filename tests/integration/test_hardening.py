@@ -356,7 +356,7 @@ def test_the_sweeper_removes_the_work_folders_of_killed_hf_tasks(sessions, tmp_p
 def test_options_answers_the_allowed_methods(client):
     r = client.options("/v1/studies")
     assert r.status_code == 204 and set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "POST", "OPTIONS"}
-    r = client.options("/v1/studies/12")
-    assert r.status_code == 204 and set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "OPTIONS"}
+    r = client.options("/v1/studies/12")  # DELETE: a finished study (the product branch's route)
+    assert r.status_code == 204 and set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "DELETE", "OPTIONS"}
     r = client.put("/v1/studies/12")
-    assert r.status_code == 405 and r.headers["allow"] == "GET, HEAD" and problem(r)
+    assert r.status_code == 405 and r.headers["allow"] == "DELETE, GET, HEAD" and problem(r)
