@@ -545,6 +545,40 @@ def _check_duration(v: Optional[float], info: ValidationInfo) -> Optional[float]
     return v
 
 
+class WindSpec(_Spec):
+    """The wind of every load case: uniform hub-height series, or a TurbSim full field."""
+
+    field: Annotated[Literal["uniform", "turbsim"], _choice(("uniform", "turbsim"))] = Field(
+        "uniform", description="uniform (hub-height Kaimal series over the whole rotor) | turbsim (TurbSim full "
+                               "field, InflowWind WindType 3, made once per load case and TurbSim version).")
+    turbulence_model: Annotated[Literal["NTM", "1ETM", "2ETM", "3ETM"], _choice(("NTM", "1ETM", "2ETM", "3ETM"))] = \
+        Field("NTM", description="TurbSim IEC_WindType (turbsim only).")
+    shear_exponent: float = _unit("-", "Power-law shear exponent of the field (turbsim only)", default=0.14)
+    grid_points: int = Field(21, description="TurbSim grid points per side, odd, 3-101 (turbsim only).")
+
+    @model_validator(mode="after")
+    def _check(self) -> "WindSpec":
+        from .loadcases import LoadCase
+
+        defaults = {"turbulence_model": "NTM", "shear_exponent": 0.14, "grid_points": 21}
+        given = {k for k in self.model_fields_set - {"field"} if getattr(self, k) != defaults[k]}
+        if self.field != "turbsim" and given:
+            raise ValueError(f"{sorted(given)} apply to field 'turbsim' only")
+        for k in ("shear_exponent", "grid_points"):
+            try:
+                LoadCase(mean_wind=10.0, seed=1, **{k: getattr(self, k)})
+            except DFSMError as exc:
+                raise _At(k, str(exc)) from None
+        return self
+
+    def case_options(self) -> dict:
+        """Keyword arguments of :class:`~dfsm_core.loadcases.LoadCase` (none for uniform wind)."""
+        if self.field != "turbsim":
+            return {}
+        return {"wind_field": "turbsim", "turbulence_model": self.turbulence_model,
+                "shear_exponent": float(self.shear_exponent), "grid_points": int(self.grid_points)}
+
+
 class LoadCaseSpec(_Spec):
     """Power-production load cases (DLC 1.6-like): mean winds x seeds with Weibull weights."""
 
@@ -559,6 +593,7 @@ class LoadCaseSpec(_Spec):
     weibull: WeibullSpec = Field(default_factory=WeibullSpec, description="Wind distribution.")
     seed_aggregate: Annotated[Literal["mean", "max"], _choice(("mean", "max"))] = Field(
         "mean", description="How a mean wind's seeds combine: mean or max.")
+    wind: WindSpec = Field(default_factory=WindSpec, description="Uniform wind or a TurbSim full field.")
 
     @field_validator("mean_winds", mode="before")
     @classmethod
@@ -640,7 +675,8 @@ class LoadCaseSpec(_Spec):
                          self.weibull_k, self.weibull_mean,
                          transient=self.transient if transient is None else transient,
                          turbulence_class=self.turbulence_class, hs=self.hs, tp=self.tp, gamma=self.gamma,
-                         edges=None if len(winds) > 1 else [max(winds[0] - 1.0, 0.0), winds[0] + 1.0])
+                         edges=None if len(winds) > 1 else [max(winds[0] - 1.0, 0.0), winds[0] + 1.0],
+                         **self.wind.case_options())
 
     def seed_table(self) -> list[list[int]]:
         """Seeds of every mean wind (as :func:`dlc16_set` derives them)."""
@@ -889,7 +925,8 @@ class DFSMSpec(_Spec):
 
 # ----------------------------------------------------------------------------- HF, controller
 _HF_OPTION_BACKENDS = {"deck": ("openfast", "external"), "executable": ("openfast",),
-                       "time_limit_s": ("openfast",), "version": ("openfast", "external")}
+                       "time_limit_s": ("openfast",), "version": ("openfast", "external"),
+                       "initial_conditions": ("openfast",)}
 
 
 class HFSpec(_Spec):
@@ -905,6 +942,9 @@ class HFSpec(_Spec):
     time_limit_s: OptPosNum = _unit("s", "Wall time limit of one OpenFAST run (openfast only)", default=None)
     version: Optional[str] = Field(None, description="Label of the HF results, 1-24 letters, digits, '.', '_', '-' "
                                                      "(part of every content key).")
+    initial_conditions: Optional[Annotated[Literal["iea15"], _choice(("iea15",))]] = Field(
+        None, description="iea15: ElastoDyn initial states near the IEA-15 UMaineSemi operating point of each mean "
+                          "wind (openfast only; shortens the start-up transient).")
 
     @field_validator("plant", mode="before")
     @classmethod
