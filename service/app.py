@@ -186,7 +186,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
         title="DFSM multi-fidelity optimization service",
         version=__version__,
         description=DESCRIPTION,
-        docs_url="/docs",
+        docs_url=None,  # served by service.ui with local assets (no CDN)
         redoc_url=None,
         openapi_url="/openapi.json",
         lifespan=lifespan,
@@ -199,10 +199,19 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     for module in (health, teams, datasets, studies, evaluations, hf_requests):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(models_routes.router, prefix=API_PREFIX)
+    from .routes import analysis
+
+    app.include_router(analysis.router, prefix=API_PREFIX)
+    from . import ui
+
+    ui.install(app)  # the dashboard at /ui, Swagger UI and ReDoc served locally
     _problem_openapi(app)
     # innermost first: the catch-all sees every exception of the app, the body limit refuses
     # an oversized body before anything reads it, the in-flight limit is outermost
     app.add_middleware(CatchAll)
+    from .yaml_body import YamlBodyMiddleware
+
+    app.add_middleware(YamlBodyMiddleware)  # POST /v1/studies also takes the study file as YAML
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(_InFlightLimit, limit=_pool_capacity(engine))
     if settings.server_timing:

@@ -426,6 +426,7 @@ def _step(ctx: Context, study_id: int, token: str, snap: _Snapshot, redispatch: 
                     assert driver is not None
                     results = [plan.aggregate(p, [_outcome(rows[i]) for i in group])
                                for p, group in zip(pend["points"], pend["rows"])]
+                    _note_baseline(env, plan, pend["points"], results, "high")
                     driver.tell(results, pend["request_id"])
                 env["pending"] = None
                 env["lf_reply"] = None
@@ -501,10 +502,63 @@ def _write_iterations(s: Session, study_id: int, env: dict, driver: Driver, plan
         payload = rec.to_dict()
         if rec.candidate is not None:
             payload["candidate_x"] = _unit_point(problem, rec.candidate)
+        values = _iteration_values(driver, problem, rec)
+        if values:
+            payload["values"] = values
         repo.append_iteration(s, study_id, rec.iteration, center=center,
                               radius=math.nan if rec.radius is None else float(rec.radius),
                               ratio=rec.ratio, accepted=bool(rec.accepted), merit=rec.merit, payload=payload)
     env["iterations"] = max(start, len(history))
+
+
+def _iteration_values(driver: Driver, problem, rec) -> dict:
+    """Objective and constraint values (user units) the optimizer knew at an iteration's centre
+    and candidate, per fidelity: ``{"center": {"high": {"objective": .., "constraints": {..}},
+    "low": {..}}, "candidate": {..}}`` (what the dashboard's convergence history plots)."""
+    import json
+
+    import numpy as np
+
+    from .drivers import SingleFidelityDriver
+
+    def summary(metrics) -> Optional[dict]:
+        if not metrics:
+            return None
+        m = {k: (math.nan if v is None else float(v)) for k, v in dict(metrics).items()}
+        try:
+            obj = float(problem.objectives[0].value(m))
+        except (KeyError, TypeError, ValueError):
+            return None
+        fin = lambda v: v if v is not None and math.isfinite(v) else None  # noqa: E731
+        return {"objective": fin(obj), "constraints": {c.name: fin(m.get(c.name)) for c in problem.constraints}}
+
+    found: dict = {}
+    machine = getattr(driver, "machine", None)
+    archive = getattr(machine, "_s", {}).get("archive") if machine is not None else None
+    for role, u in (("center", rec.center), ("candidate", rec.candidate)):
+        if u is None:
+            continue
+        u = np.asarray(u, dtype=float)
+        out: dict = {}
+        if archive:
+            for e in archive:
+                if np.max(np.abs(np.asarray(e["u"], dtype=float) - u)) <= 1e-9:
+                    for fid, key in (("high", "hf"), ("low", "lf")):
+                        v = summary(e.get(key))
+                        if v is not None:
+                            out[fid] = v
+                    break
+        elif isinstance(driver, SingleFidelityDriver):
+            x = problem.from_unit(np.clip(u, 0.0, 1.0))
+            for k, r in driver.state_dict().get("archive", {}).items():
+                if _same_point(json.loads(k), x):
+                    v = summary((r or {}).get("metrics"))
+                    if v is not None:
+                        out[driver.fidelity] = v
+                    break
+        if out:
+            found[role] = out
+    return found
 
 
 def _unit_point(problem, u) -> dict:
@@ -647,11 +701,69 @@ def studies_ready(s: Session, team_id: int, evaluation_ids: Iterable[int], *,
     return targets
 
 
+def _same_point(a: Mapping[str, float], b: Mapping[str, float]) -> bool:
+    return set(a) == set(b) and all(math.isclose(float(a[k]), float(b[k]), rel_tol=1e-9, abs_tol=1e-12) for k in a)
+
+
+def _note_baseline(env: dict, plan: Plan, points: Iterable[Mapping[str, float]], results: Iterable[Any],
+                   fidelity: str) -> None:
+    """Keep the metrics of the initial point ``x0`` (the baseline of the optimum) when it is among
+    ``points`` (evaluated at ``fidelity``), once."""
+    if env.get("baseline") is not None or not plan.x0:
+        return
+    for p, r in zip(points, results):
+        if _same_point(p, plan.x0) and not getattr(r, "reason", None):
+            env["baseline"] = {"fidelity": fidelity, "metrics": {k: float(v) for k, v in dict(r.metrics).items()}}
+            return
+
+
+def baseline_of(env: Mapping[str, Any], driver: Driver, plan: Plan, optimum: Mapping[str, Any]) -> dict:
+    """The optimum's baseline fields: ``baseline`` (x0 with its objective, constraints and
+    feasibility at the fidelity that ranks points, or ``None`` when x0 was not evaluated there)
+    and ``improvement`` (relative objective improvement over the baseline, positive = better;
+    ``None`` without a baseline or when the baseline objective is 0)."""
+    import numpy as np
+
+    from dfsm_core.optimize.problem import make_result
+
+    import json
+
+    from .drivers import SingleFidelityDriver
+
+    b = env.get("baseline")
+    if b is None and isinstance(driver, SingleFidelityDriver):
+        for key, rec in driver.state_dict().get("archive", {}).items():
+            if _same_point(json.loads(key), plan.x0) and rec and not rec.get("reason"):
+                b = {"fidelity": driver.fidelity, "metrics": dict(rec.get("metrics") or {})}
+                break
+    if b is None:
+        return {"baseline": None, "improvement": None}
+    prob = plan.problem
+    metrics = {k: (math.nan if v is None else float(v)) for k, v in b["metrics"].items()}
+    try:
+        u0 = np.asarray(prob.to_unit(plan.x0, "x0"), float)
+        prob = prob.with_scales(metrics)  # automatic scales: user-unit values and feasibility do not depend on them
+        r = make_result(prob, u0, metrics, feas_tol=1e-6, success=False, status=0, message="x0", n_lf=0, n_hf=0,
+                        nit=0, history=[], fidelity=b["fidelity"])
+    except Exception:  # noqa: BLE001 - a metric missing at x0: no baseline rather than no result
+        return {"baseline": None, "improvement": None}
+    base = {"x": dict(plan.x0), "objective": r.objective if math.isfinite(r.objective) else None,
+            "constraints": {k: (v if math.isfinite(v) else None) for k, v in r.constraints.items()},
+            "feasible": r.feasible, "fidelity": b["fidelity"]}
+    imp = None
+    opt_obj = optimum.get("objective")
+    if base["objective"] not in (None, 0.0) and isinstance(opt_obj, (int, float)) and math.isfinite(opt_obj):
+        sign = -1.0 if prob.objectives[0].sense == "max" else 1.0
+        imp = sign * (base["objective"] - float(opt_obj)) / abs(base["objective"])
+    return {"baseline": base, "improvement": imp}
+
+
 def _finish(ctx: Context, s: Session, study_id: int, token: str, snap: _Snapshot, env: dict, driver: Driver,
             plan: Plan) -> str:
     res = driver.result()
     optimum = res.to_dict()
     optimum.pop("history", None)
+    optimum.update(baseline_of(env, driver, plan, optimum))
     failed = res.status == -1 or not math.isfinite(res.fun)
     env["phase"] = "done"
     progress = {**snap.progress, "phase": "done", "message": res.message, "optimum": optimum, "waiting_on": None}
@@ -804,11 +916,12 @@ def run_lofi(ctx: Context, study_id: int, seq: int) -> str:
         _fail_study(ctx, study_id, me, f"low-fidelity work failed: {public_reason(exc)}")
         _start_held(ctx, snap.team_id)
         return "failed"
+    report = reply["model"].pop("report", None) if pend["kind"] == "fit" and isinstance(reply.get("model"), dict) else None
     env["lf_reply"] = reply
     try:
         with session_scope(ctx.sessions) as s:
             if pend["kind"] == "fit":
-                _record_model(s, study_id, snap, reply["model"])
+                _record_model(s, study_id, snap, reply["model"], report)
             repo.save_optimizer_state(s, study_id, snap.version, env)
             released = _release(s, study_id, me, QUEUED)
     except repo.StaleVersion as exc:
@@ -888,8 +1001,9 @@ def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
     return {"artifact": rel, "fingerprint": model.fingerprint(), "fit_s": fit_s, "rows": ids,
             "margin": info.get("margin"), "max_real_eig_grid": float(info.get("max_real_eig_grid", math.nan)),
             "winds": [float(w) for w in model.winds],
-            # the training design: its points and the fit split by them (x_init, design_1, ...)
-            "points": info.get("points"), "controllers": model.report.get("controllers")}
+            # the training design's points; the full fit report (split by point: x_init,
+            # design_1, ...) goes to the model row only, not the optimizer state
+            "points": info.get("points"), "report": model.report}
 
 
 def _store_model(ctx: Context, model) -> str:
@@ -906,7 +1020,18 @@ def _store_model(ctx: Context, model) -> str:
     return rel
 
 
-def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping) -> None:
+def _jsonable_report(report: Optional[Mapping]) -> dict:
+    """The model's fit report as plain JSON (non-finite numbers as None); {} without one."""
+    import json
+
+    if not report:
+        return {}
+    return json.loads(json.dumps(report, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)),
+                      parse_constant=lambda c: None)
+
+
+def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping,
+                  report: Optional[Mapping] = None) -> None:
     """A ``dfsm_models`` row for the fitted model, linked from the study."""
     from .study_specs import training
 
@@ -916,7 +1041,8 @@ def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping) ->
                                           "load_cases": tr.load_cases.to_dict(), "fit": tr.fit},
                              "study_id": study_id})
     repo.claim_model(s, row.id, f"study {study_id}")
-    repo.finish_model(s, row.id, "done", fit_report={k: v for k, v in model.items() if k != "rows"},
+    repo.finish_model(s, row.id, "done", fit_report={**{k: v for k, v in model.items() if k != "rows"},
+                                                     **_jsonable_report(report)},
                       artifact_path=model["artifact"], fingerprint=model["fingerprint"])
     s.execute(update(Study).where(Study.id == study_id).values(model_id=row.id)
               .execution_options(synchronize_session=False))

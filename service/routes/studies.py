@@ -69,7 +69,7 @@ async def team_read(request: Request, credentials: Optional[HTTPAuthorizationCre
     def work() -> T:
         session = state.read_sessions()
         try:
-            return read(session, current_team(credentials, session, state.settings))
+            return read(session, current_team(credentials, session, state.settings, request))
         finally:
             session.close()
 
@@ -135,7 +135,8 @@ def submit_study(body: StudyCreate, team: CurrentTeam, session: SessionDep, disp
     file fields must be under the server's allowed folders (``DFSM_SPEC_FILE_ROOTS``, none by
     default); the work a spec asks for is bounded (``DFSM_SPEC_MAX_*``: 422 naming the field and
     the limit). With an ``Idempotency-Key``, a retry returns the first study
-    (``Idempotent-Replayed: true``)."""
+    (``Idempotent-Replayed: true``). The body may also be YAML (``Content-Type:
+    application/yaml``): the study file as it is."""
     key = idem.check_key(idempotency_key)
     digest = idem.request_hash(body.model_dump(mode="json")) if key else None
     if key:
@@ -202,14 +203,29 @@ def resume_study(study_id: IdPath, team: CurrentTeam, session: SessionDep, dispa
     return StudyPublic.model_validate(study)
 
 
+@router.delete("/{study_id}", status_code=status.HTTP_204_NO_CONTENT,
+               responses={**_NOT_FOUND, 409: {"model": ErrorPublic, "description": "Queued or running: cancel first."}})
+def delete_study(study_id: IdPath, team: CurrentTeam, session: SessionDep) -> Response:
+    """Delete a finished, failed or cancelled study (its iterations, Pareto points and HF
+    requests); its evaluations stay in the team's HF cache."""
+    svc.delete_study(session, team.id, study_id)
+    session.commit()
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
 @router.get("/{study_id}/iterations", response_model=IterationsPublic, responses=_NOT_FOUND)
 async def list_iterations(study_id: IdPath, request: Request, credentials: BearerCredentials, page: ReadPage,
-                          after: Annotated[Optional[int], Query(ge=-1, le=INT32_MAX, description="Only iterations with index > after.")] = None,
+                          after: Annotated[Optional[int], Query(ge=0, le=INT32_MAX,
+                                                                description="Only iterations with seq > after (seq = "
+                                                                            "index + 1, like the evaluations' cursor: "
+                                                                            "`after=0` is every iteration).")] = None,
                           ) -> IterationsPublic:
-    """The study's iterations by index (poll with ``?after=<last index>``)."""
+    """The study's iterations by index (poll with ``?after=<last seq>``; ``seq`` is 1-based,
+    ``index`` 0-based, so ``?after=0`` includes iteration 0)."""
     def read(session: Session, team: Team) -> IterationsPublic:
-        rows, count = repo.list_iterations(session, study_id, team_id=team.id, after=after, offset=page.offset,
-                                           limit=page.limit)
+        rows, count = repo.list_iterations(session, study_id, team_id=team.id,
+                                           after=None if after is None else after - 1,
+                                           offset=page.offset, limit=page.limit)
         return IterationsPublic(data=[IterationPublic.model_validate(r) for r in rows], count=count)
 
     return await team_read(request, credentials, read)

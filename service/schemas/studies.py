@@ -17,9 +17,10 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator, model_validator
 
 from dfsm_core.study_spec import public_spec, study_json_schema
+from dfsm_core.units import UNITS_DOC
 
 from .common import ORMModel
 
@@ -75,7 +76,8 @@ class StudyPublic(ORMModel):
     name: str
     kind: Literal["controller", "ccd"]
     fidelity: Literal["low", "high", "multi"]
-    status: StudyStatusName
+    status: StudyStatusName = Field(description="`awaiting_hf` only while HF requests wait for uploads (external "
+                                                "backend); HF work the service runs itself is `running`.")
     error: Optional[str] = Field(None, description="Why the study failed.")
     attempts: int = Field(description="Times a control step was lost with its worker and retried.")
     model_id: Optional[int] = Field(None, description="The DFSM the low fidelity uses: the stored model the spec named "
@@ -98,6 +100,13 @@ class StudyPublic(ORMModel):
     def _public(cls, v: Any) -> Any:
         return finite_or_none(public_spec(v or {}))  # ids, not server paths
 
+    @model_validator(mode="after")
+    def _shown_status(self) -> "StudyPublic":
+        from ..studies_service import public_status
+
+        self.status = public_status(self.status, self.progress)
+        return self
+
 
 class StudiesPublic(BaseModel):
     data: list[StudyPublic]
@@ -106,6 +115,7 @@ class StudiesPublic(BaseModel):
 
 class IterationPublic(ORMModel):
     index: int = Field(description="0-based iteration number.")
+    seq: int = Field(0, description="1-based position (index + 1): the `after` cursor, as for evaluations.")
     center: dict[str, Optional[float]] = Field(description="Trust-region centre (or evaluated point), physical units.")
     radius: Optional[float] = Field(None, description="Trust radius (unit box); null for single-fidelity studies.")
     ratio: Optional[float] = Field(None, description="Actual / predicted merit reduction; null when undefined.")
@@ -119,6 +129,11 @@ class IterationPublic(ORMModel):
     @classmethod
     def _finite(cls, v: Any) -> Any:
         return finite_or_none(v)
+
+    @model_validator(mode="after")
+    def _seq(self) -> "IterationPublic":
+        self.seq = self.index + 1
+        return self
 
 
 class IterationsPublic(BaseModel):
@@ -139,7 +154,7 @@ class EvaluationPublic(ORMModel):
     attempts: int
     reason: Optional[str] = Field(None, description="Why it failed.")
     metrics: Optional[dict[str, Optional[float]]] = Field(None, description="Per-case metrics; null until done and "
-                                                                            "when failed.")
+                                                                            "when failed. " + UNITS_DOC)
     has_timeseries: bool = False
     created_at: datetime
     started_at: Optional[datetime] = None
@@ -173,14 +188,23 @@ class StudyEvaluationsPublic(BaseModel):
     count: int = Field(description="Number of evaluations matching (all pages).")
 
 
+class BaselinePublic(BaseModel):
+    x: dict[str, Optional[float]] = Field(description="The initial point x0 (physical units).")
+    objective: Optional[float] = Field(None, description="Objective at x0 in its own units.")
+    constraints: dict[str, Optional[float]] = Field(default_factory=dict, description="Constraint metrics at x0.")
+    feasible: bool
+    fidelity: str
+
+
 class OptimumPublic(BaseModel):
     study_id: int
     x: dict[str, Optional[float]] = Field(description="Best feasible point (physical units); the least infeasible if none is.")
     x_unit: list[Optional[float]]
     fun: Optional[float] = Field(None, description="Scaled objective at x.")
     objective: Optional[float] = Field(None, description="Objective at x in its own units.")
-    constraints: dict[str, Optional[float]]
-    metrics: dict[str, Optional[float]] = Field(description="Every metric at x (HF for high/multi, LF for low).")
+    constraints: dict[str, Optional[float]] = Field(description="Constraint metrics at x, in the metrics' units.")
+    metrics: dict[str, Optional[float]] = Field(description="Every metric at x (HF for high/multi, LF for low). "
+                                                + UNITS_DOC)
     feasible: bool
     max_violation: Optional[float] = None
     success: bool = Field(description="Converged and feasible.")
@@ -193,6 +217,10 @@ class OptimumPublic(BaseModel):
     n_hf: int
     nit: int
     fidelity: str
+    baseline: Optional[BaselinePublic] = Field(None, description="The initial point x0 at the fidelity that ranks "
+                                               "points (null when x0 was not evaluated there).")
+    improvement: Optional[float] = Field(None, description="Relative objective improvement of x over the baseline "
+                                         "[-] (0.25 = 25 % better; negative = worse); null without a baseline.")
 
 
 class ParetoPointPublic(ORMModel):

@@ -114,8 +114,12 @@ def test_multifidelity_study_runs_to_the_library_optimum(client, make_team, refe
         assert row["radius"] == pytest.approx(rec.radius)
         assert set(row["center"]) == {"omega_pc", "zeta_pc"}
     assert its["data"][0]["center"] == {"omega_pc": 0.18, "zeta_pc": 2.2}
-    later = client.get(f"/v1/studies/{sid}/iterations?after=0", headers=h).json()
+    assert [i["seq"] for i in its["data"]] == [1, 2], "seq = index + 1: the ?after= cursor"
+    every = client.get(f"/v1/studies/{sid}/iterations?after=0", headers=h).json()
+    assert [i["index"] for i in every["data"]] == [0, 1], "?after=0 includes iteration 0"
+    later = client.get(f"/v1/studies/{sid}/iterations?after=1", headers=h).json()
     assert [i["index"] for i in later["data"]] == [1] and later["count"] == 1
+    assert client.get(f"/v1/studies/{sid}/iterations?after=-1", headers=h).status_code == 422
 
     # evaluations: one HF row per (point, load case), all done, each with its time series
     evs = client.get(f"/v1/studies/{sid}/evaluations", headers=h).json()
@@ -411,3 +415,23 @@ def test_training_design_rows_are_the_design_points_and_the_optimum_is_the_libra
     assert len(evs) >= 3
     model = client.get(f"/v1/models/{body['model_id']}", headers=h).json()
     assert set(model["fit_report"]["controllers"]) == {"x_init", "design_1", "design_2"}
+
+
+def test_awaiting_hf_is_shown_only_while_hf_requests_wait(client, make_team):
+    """A study whose HF rows the service computes itself (reference backend, in-process or on
+    the hifi workers) is ``running`` to its users, although the control loop stores
+    ``awaiting_hf``; only a study waiting for uploads (HF requests) shows ``awaiting_hf``."""
+    from service.db import repository as repo
+    from service.db.session import session_scope
+
+    team = make_team("acme")
+    with session_scope(client.app.state.db.sessions) as s:
+        st = repo.create_study(s, team.id, "s", "controller", "multi", {"name": "s"})
+        repo.set_study_status(s, st.id, "awaiting_hf")
+        st.progress = {"phase": "hf", "hf_rows": [1, 2], "waiting_on": {"running": 2}}
+        sid = st.id
+    body = client.get(f"/v1/studies/{sid}", headers=team.headers).json()
+    assert body["status"] == "running" and body["progress"]["phase"] == "hf"
+    with session_scope(client.app.state.db.sessions) as s:
+        repo.get_study(s, sid).progress = {"phase": "hf", "hf_rows": [1, 2], "hf_requests": [7]}
+    assert client.get(f"/v1/studies/{sid}", headers=team.headers).json()["status"] == "awaiting_hf"
