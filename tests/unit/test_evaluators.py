@@ -238,7 +238,7 @@ def test_external_backend_scores_uploaded_runs_and_refuses_to_simulate(template,
     bundle = ev.hf_request_bundle(X0, list(lcs), tmp_path, request_id="7")
     m = read_manifest(bundle)
     assert m["request_id"] == "7" and m["backend"]["version"] == "openfast-5.0.0"
-    assert m["design"]["controller"] == X0 and m["cases"][0]["run_name"] == "U14_S14001"
+    assert m["design"]["controller"] == X0 and m["cases"][0]["run_name"] == "U14_W14001"
 
 
 def test_hf_options_are_checked(template, cases, tmp_path):
