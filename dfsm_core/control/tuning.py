@@ -21,7 +21,7 @@ procedure of the ROSCO toolbox (Abbas et al. 2022, WES 7:53; rosco 2.10.6
    ``F_FlCornerFreq = [ptfm_freq, damping]``.
 
 With :class:`~dfsm_core.turbine.TurbineParams` defaults and the IEA-15 rotor table this
-reproduces the toolbox's files in ``shared/data/rosco-tuning`` to their printed precision.
+reproduces the toolbox's files of the reference data set (``rosco-tuning/``, a test fixture) to their printed precision.
 """
 from __future__ import annotations
 

@@ -437,7 +437,7 @@ class ReferenceBackend:
 
 # --------------------------------------------------------------------------- openfast
 #: Operating points of the IEA-15 on the VolturnUS-S in turbulent wind (the reference runs'
-#: initial states, ``../shared/data/openfast/manifest.json``, and the rated point): mean
+#: initial states, the reference data set's ``openfast/manifest.json``, and the rated point): mean
 #: wind [m/s] -> (blade pitch [deg], rotor speed [rpm], surge [m], heave [m], pitch [deg]).
 IEA15_OPERATING_POINTS = {
     10.75: (0.0, 7.56, 20.0, -0.14, 4.0),
