@@ -56,7 +56,8 @@ from dfsm_core.optimize import (
     controller_problem,
 )
 from dfsm_core.optimize.drivers import run_high, run_low, run_multifidelity
-from dfsm_core.optimize.evaluators import ControllerEvaluator, solve_subproblem_batched
+from dfsm_core.optimize.evaluators import ControllerEvaluator
+from dfsm_core.optimize.subproblem import solve_subproblem_batched
 from dfsm_core.optimize.problem import OptimizeWarning
 from dfsm_core.studies import fit_dfsm_at
 

@@ -186,7 +186,7 @@ def main(argv=None) -> dict:
     from dfsm_core import turbsim
     from dfsm_core.optimize import InMemoryCache, SingleFidelityOptions
     from dfsm_core.optimize.drivers import run_low, run_multifidelity
-    from dfsm_core.optimize.evaluators import solve_subproblem_batched
+    from dfsm_core.optimize.subproblem import solve_subproblem_batched
     from dfsm_core.studies import fit_dfsm_at
 
     t_start = time.perf_counter()

@@ -7,7 +7,7 @@ queue, a user pressing Ctrl-C in a notebook); it only calls the check at safe po
 - :func:`dfsm_core.simulate.simulate`: every few hundred steps of the generic loop, and at
   every chunk boundary of the compiled loops (the loop is then run in chunks of at most
   :data:`CHUNK_STEPS` steps);
-- :func:`dfsm_core.plants.openfast_runner.run_openfast`: about every 0.5 s while OpenFAST
+- :func:`dfsm_core.hf.openfast_runner.run_openfast`: about every 0.5 s while OpenFAST
   runs; a cancelled run's process group is killed.
 
 A check is installed for a block of code with :func:`cancel_scope` (it applies to every

@@ -57,8 +57,8 @@ from .optimize.evaluators import (
     HF_BACKENDS,
     METRIC_NAMES,
     PLANT_VARIABLE_NAMES,
-    solve_subproblem_batched,
 )
+from .optimize.subproblem import solve_subproblem_batched
 from .optimize.problem import CONTROLLER_VARIABLES, Constraint, Objective, Problem, Variable
 from .optimize.trust_region import TrustRegionOptions, solve_subproblem
 
@@ -1035,7 +1035,7 @@ class HFSpec(_Spec):
         deck = files.resolve(v, _ctx(info).get("base_dir"))
         if deck.suffix.lower() != ".fst":
             raise ValueError(f"must be an OpenFAST input file (.fst); got {deck.name!r}")
-        from .plants.openfast_runner import _scan_deck, deck_fingerprint
+        from .hf.openfast_runner import _scan_deck, deck_fingerprint
 
         try:
             if not files.unrestricted:  # what the deck references must be allowed too

@@ -53,6 +53,7 @@ from typing import Iterator
 
 import numpy as np
 
+from ._process import run_process
 from ._validation import DataError, DFSMError
 
 __all__ = [
@@ -251,8 +252,6 @@ def run_turbsim(inp: str | os.PathLike, executable: str | os.PathLike | None = N
     TurbSimError
         TurbSim failed, timed out or wrote no field; the message quotes the end of its output.
     """
-    from .plants.openfast_runner import run_process
-
     inp = Path(inp).resolve()
     exe = find_turbsim(executable)
     log_path = inp.with_suffix(".log")

@@ -5,7 +5,7 @@ The agent polls the service for pending HF requests, and for each one:
 1. downloads the bundle into ``<work>/request_<id>/`` and writes a case deck per case: the
    bundle's own (``deck/``, when the study's spec has ``hf.deck``), else one written from the
    agent's template deck (``--deck``) with the bundle's ``DISCON.IN`` and the case's load case
-   (the same inputs the bundle holds: :func:`~dfsm_core.plants.openfast_runner.write_case_deck`);
+   (the same inputs the bundle holds: :func:`~dfsm_core.hf.openfast_runner.write_case_deck`);
 2. writes a job script per case (``<case>.job.sh``: run OpenFAST on ``<case>.fst`` in the case
    folder, then record its exit status in ``<case>.done``) and submits it with the command
    template (``--submit``, default ``sh {script}``: run it here; ``sbatch {script}``,
@@ -183,7 +183,7 @@ class Agent:
         """Bundle unpacked, one case deck per case (idempotent)."""
         from dfsm_core.control.discon import read_discon
         from dfsm_core.loadcases import LoadCase
-        from dfsm_core.plants.openfast_runner import write_case_deck
+        from dfsm_core.hf.openfast_runner import write_case_deck
 
         folder = self.work / f"request_{rid}"
         folder.mkdir(parents=True, exist_ok=True)

@@ -4,11 +4,11 @@ A study whose HF backend is ``external`` publishes one HF request per design poi
 (the control loop does it: :mod:`workers.runner`, *HF requests*) and waits in ``awaiting_hf``.
 A request has a bundle (``.zip``: ``manifest.json``, ``README.txt``, the tuned ``DISCON.IN``
 of the design point and its rotor table, per case the wind and wave inputs or a case deck;
-see :mod:`dfsm_core.plants.external`) and, once answered, the accepted files.
+see :mod:`dfsm_core.hf.external`) and, once answered, the accepted files.
 
 Answering (:func:`ingest_results`): the upload holds one OpenFAST output per case of the
 request, each named ``<case_id>.outb`` (or ``.out``), as the manifest says. All files are
-checked before anything is stored (:func:`dfsm_core.plants.external.accept_upload`: names,
+checked before anything is stored (:func:`dfsm_core.hf.external.accept_upload`: names,
 every expected channel, complete and finite, covering the case, mean wind of the case) and
 scored with the study's own per-case metrics
 (:meth:`~dfsm_core.optimize.evaluators.ControllerEvaluator.score_run`). Then, in one
@@ -68,7 +68,7 @@ def manifest_of(req: HFRequest, store: Optional[ArtifactStore] = None) -> dict:
     if req.manifest:
         return dict(req.manifest)
     if store is not None and req.bundle_path and store.exists(req.bundle_path):
-        from dfsm_core.plants.external import read_manifest
+        from dfsm_core.hf.external import read_manifest
 
         return read_manifest(store.path(req.bundle_path))
     raise repo.NotFound("HF request bundle not found")
@@ -142,8 +142,8 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
         a channel missing, NaN, too short, of another case (422; the message names every
         bad file and why; nothing stored).
     """
-    from dfsm_core.plants.external import UploadError as BadFiles
-    from dfsm_core.plants.external import accept_upload
+    from dfsm_core.hf.external import UploadError as BadFiles
+    from dfsm_core.hf.external import accept_upload
     from workers.runner import studies_ready
     from workers.series_store import store_series
 

@@ -157,7 +157,7 @@ def check_openfast(executable: str | None = None) -> str | None:
     import shutil
     import subprocess
 
-    from dfsm_core.plants.openfast_runner import _VERSION
+    from dfsm_core.hf.openfast_runner import _VERSION
 
     exe = executable or os.environ.get("DFSM_OPENFAST") or None
     configured = exe is not None

@@ -664,7 +664,7 @@ def _publish_hf_requests(ctx: Context, s: Session, study_id: int, team_id: int, 
                 logger.warning("study %s: no HF request for %s: %s", study_id, point, exc)
                 covered.update(ids)
                 continue
-            from dfsm_core.plants.external import read_manifest
+            from dfsm_core.hf.external import read_manifest
 
             manifest = read_manifest(bundle)
             rel, _ = ctx.artifacts.store_file(bundle, "hf_requests")

@@ -13,7 +13,7 @@ Bundle (:func:`make_request_bundle`)::
                          wave elevation (SeaState WaveMod 5 file)   [without a template deck]
     deck/...             with a template deck: one self-contained copy of the deck and, per
                          case, the case deck written by
-                         :func:`~dfsm_core.plants.openfast_runner.write_case_deck`
+                         :func:`~dfsm_core.hf.openfast_runner.write_case_deck`
                          (``deck/<fst folder>/<case>.fst`` and its files, the wind and wave
                          inputs among them)
 
@@ -50,14 +50,30 @@ import numpy as np
 from .. import __version__, channels
 from .._validation import DataError, DFSMError
 from ..loadcases import LoadCase, LoadCaseSet
-from .hf_backends import (
+from ..io import read_run
+from .base import (
     CaseResult,
+    HFBackendError,
+    HFRequestBundle,
     _load_discon,
     _package_version,
     _tuned,
     case_content_key,
     case_name,
     split_design,
+    wind_letter,
+)
+from .openfast_runner import (
+    _abs,
+    _InputFile,
+    _mirror,
+    _scan_deck,
+    _write_case_files,
+    deck_fingerprint,
+    template_discon,
+    validate_case_deck,
+    write_uniform_wind,
+    write_wave_elevation,
 )
 
 __all__ = [
@@ -70,6 +86,7 @@ __all__ = [
     "expected_files",
     "accept_upload",
     "run_name",
+    "ExternalBackend",
 ]
 
 #: Format tag of ``manifest.json``.
@@ -91,8 +108,6 @@ def effective_version(version: str, template_fst: str | os.PathLike | None = Non
         raise DFSMError(f"backend version must be a non-empty string; got {version!r}")
     if template_fst is None:
         return version
-    from .openfast_runner import deck_fingerprint
-
     return f"{version}+deck-{deck_fingerprint(template_fst)[:12]}"
 
 
@@ -121,8 +136,6 @@ def run_name(load_case: LoadCase) -> str:
     """``U<mean wind>_W<wind seed>`` (uniform wind) or ``U<mean wind>_F<wind seed>`` (TurbSim
     full field): the run a load case is. Never ``U14_S14001``, the names of the reference
     OpenFAST runs (TurbSim runs of another input file: a bundle's case is not one of them)."""
-    from .hf_backends import wind_letter
-
     wind = f"{load_case.mean_wind:g}".replace(".", "p")
     return f"U{wind}_{wind_letter(load_case)}{load_case.seed}"
 
@@ -256,12 +269,12 @@ def make_request_bundle(design: Mapping[str, Any] | None, load_cases, template_d
     ----------
     design : mapping or None
         Controller design point and plant parameters (see
-        :func:`~dfsm_core.plants.hf_backends.split_design`).
+        :func:`~dfsm_core.hf.base.split_design`).
     load_cases : LoadCase, LoadCaseSet or iterable of LoadCase
         The cases to simulate.
     template_deck : str or path-like, optional
         OpenFAST deck (``.fst``): the bundle then holds a copy of it and one case deck per
-        load case (see :func:`~dfsm_core.plants.openfast_runner.write_case_deck`).
+        load case (see :func:`~dfsm_core.hf.openfast_runner.write_case_deck`).
     out_dir : str or path-like, optional
         Folder of the bundle (default: the current folder).
     signals : iterable of str, optional
@@ -274,7 +287,7 @@ def make_request_bundle(design: Mapping[str, Any] | None, load_cases, template_d
         fingerprint); part of each case's content key.
     content_keys : iterable of str, optional
         The caller's own content key per case (default
-        :func:`~dfsm_core.plants.hf_backends.case_content_key` with backend ``"external"``).
+        :func:`~dfsm_core.hf.base.case_content_key` with backend ``"external"``).
     wind_mode, wave_mode : str
         Passed to ``write_case_deck`` (with a deck).
     rosco_lib : str, path-like or False
@@ -300,19 +313,6 @@ def make_request_bundle(design: Mapping[str, Any] | None, load_cases, template_d
     DeckError
         The template deck cannot be rewritten.
     """
-    from .openfast_runner import (
-        _abs,
-        _InputFile,
-        _mirror,
-        _scan_deck,
-        _write_case_files,
-        deck_fingerprint,
-        template_discon,
-        validate_case_deck,
-        write_uniform_wind,
-        write_wave_elevation,
-    )
-
     cases = _as_cases(load_cases)
     ctrl, plant = split_design(design)
     sig_entries = _signal_entries(signals)
@@ -519,8 +519,6 @@ def accept_upload(manifest: Mapping | str | os.PathLike, uploaded_files: Mapping
         problem with the file name and the channel); missing cases with ``require_all``.
         Nothing is accepted then.
     """
-    from ..io import read_run
-
     m = read_manifest(manifest)
     by_name = {name: c for c in m["cases"] for name in c["expected_files"]}
     signals = [s["name"] for s in m["signals"]]
@@ -578,3 +576,82 @@ def accept_upload(manifest: Mapping | str | os.PathLike, uploaded_files: Mapping
         raise UploadError(f"upload for HF request {m['request_id']} rejected, nothing accepted:\n  "
                           + "\n  ".join(problems))
     return results
+
+
+class ExternalBackend:
+    """Recorded data: publish request bundles, accept uploaded OpenFAST outputs later.
+
+    Parameters
+    ----------
+    template_fst : str or Path, optional
+        OpenFAST deck to write case decks from into every bundle (without it the bundle
+        holds the controller file and the wind/wave inputs only).
+    version : str
+        Version label of the results the team will upload (e.g. ``"openfast-5.0.0"``);
+        part of the content keys (with the deck fingerprint appended when a deck is given).
+    discon_template : str, Path or DisconFile, optional
+        Controller file the design point is applied to (default: the deck's own).
+    signals : iterable of str, optional
+        Canonical signals every upload must hold (default
+        :data:`~DEFAULT_SIGNALS`).
+    bundle_options : mapping, optional
+        Further keyword arguments of :func:`~dfsm_core.plants.make_request_bundle`.
+    """
+
+    name = "external"
+    asynchronous = True
+
+    def __init__(self, template_fst=None, version: str = "recorded", discon_template=None,
+                 signals: Iterable[str] | None = None, bundle_options: Mapping[str, Any] | None = None) -> None:
+        self.template_fst = Path(template_fst) if template_fst is not None else None
+        self._discon_template = _load_discon(discon_template)
+        self.signals = tuple(signals) if signals is not None else None
+        self.bundle_options = dict(bundle_options or {})
+        self.version = effective_version(version, self.template_fst)
+
+    def run_case(self, design, load_case, workdir) -> CaseResult:
+        """Not available: the external backend is asynchronous.
+
+        Raises
+        ------
+        HFBackendError
+            Always; use :meth:`request_case` and :meth:`accept_upload`.
+        """
+        raise HFBackendError(
+            "the external backend is asynchronous: call request_case(...) to publish a bundle, "
+            "then accept_upload(request, files) when the OpenFAST outputs arrive"
+        )
+
+    def request_cases(self, design: Mapping[str, Any] | None, load_cases: Iterable[LoadCase],
+                      workdir: str | os.PathLike) -> HFRequestBundle:
+        """Write one bundle for several load cases of one design into ``workdir``."""
+        path = make_request_bundle(
+            design, load_cases, self.template_fst, out_dir=workdir, signals=self.signals,
+            discon_template=self._discon_template, backend_version=self.version, **self.bundle_options)
+        return HFRequestBundle(Path(path), read_manifest(path))
+
+    def request_case(self, design: Mapping[str, Any] | None, load_case: LoadCase,
+                     workdir: str | os.PathLike) -> HFRequestBundle:
+        """Write a bundle for one load case into ``workdir``."""
+        return self.request_cases(design, [load_case], workdir)
+
+    def accept_uploads(self, request, files: Mapping[str, str | os.PathLike], *,
+                       require_all: bool = False, provenance: bool = True) -> dict[str, CaseResult]:
+        """Validate uploaded files of a request: content key -> result (all or nothing)."""
+        manifest = request.manifest if isinstance(request, HFRequestBundle) else request
+        return accept_upload(manifest, files, require_all=require_all, provenance=provenance)
+
+    def accept_upload(self, request, files: Mapping[str, str | os.PathLike], *,
+                      provenance: bool = True) -> CaseResult:
+        """Validate the uploaded output of a one-case request and return its result.
+
+        Raises
+        ------
+        ValueError
+            The file is missing, misnamed or invalid (see
+            :func:`~accept_upload`).
+        """
+        out = self.accept_uploads(request, files, require_all=True, provenance=provenance)
+        if len(out) != 1:
+            raise DFSMError(f"accept_upload: the request holds {len(out)} cases; use accept_uploads()")
+        return next(iter(out.values()))

@@ -74,9 +74,7 @@ import logging
 import os
 import re
 import shutil
-import signal
 import subprocess
-import time as _time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -85,8 +83,11 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 
 from .._validation import DataError, DFSMError
-from ..cancel import Cancelled, checkpoint, current_check
+from .._process import run_process
+from ..cancel import Cancelled
+from ..io import read_run
 from ..loadcases import LoadCase
+from .base import CaseResult, case_name
 
 __all__ = [
     "CASE_MARKER",
@@ -903,7 +904,7 @@ def write_case_deck(template_fst: str | os.PathLike, out_dir: str | os.PathLike,
         How the waves are given (SeaState ``WaveMod`` 5 / 2 / unchanged).
     root_name : str, optional
         Root name of the case files and of OpenFAST's outputs (default
-        :func:`~dfsm_core.plants.hf_backends.case_name`).
+        :func:`~dfsm_core.hf.base.case_name`).
     link : bool
         Link the template's files (True) or copy them (False, a self-contained folder).
     turbsim_file : str or path-like, optional
@@ -936,7 +937,6 @@ def write_case_deck(template_fst: str | os.PathLike, out_dir: str | os.PathLike,
         A template file or parameter line is missing, a file the case needs is missing, an
         option is invalid, or (``validate``) the written deck does not parse.
     """
-    from .hf_backends import case_name
 
     out = Path(out_dir)
     if out.is_symlink() or (out.exists() and (not out.is_dir() or any(out.iterdir()))):
@@ -1118,69 +1118,6 @@ def _read_settings(fst: Path) -> dict:
     return out
 
 
-def _kill_group(proc: subprocess.Popen) -> None:
-    """SIGKILL the process group started for ``proc`` (OpenFAST and whatever it started), then reap it."""
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, signal.SIGKILL)
-    with contextlib.suppress(Exception):
-        proc.wait(timeout=10)
-
-
-def _wait(proc: subprocess.Popen, time_limit_s: float, stop: Callable[[], bool] | None) -> int:
-    """``proc``'s return code; :class:`subprocess.TimeoutExpired` beyond ``time_limit_s``,
-    :class:`~dfsm_core.cancel.Cancelled` when ``stop`` says so (asked every 0.5 s)."""
-    if stop is None:
-        return proc.wait(timeout=time_limit_s)
-    deadline = _time.monotonic() + time_limit_s
-    while True:
-        left = deadline - _time.monotonic()
-        if left <= 0:
-            raise subprocess.TimeoutExpired(proc.args, time_limit_s)
-        try:
-            return proc.wait(timeout=min(0.5, left))
-        except subprocess.TimeoutExpired:
-            checkpoint(stop, "the OpenFAST run")
-
-
-def run_process(argv: list[str], cwd: str | os.PathLike, log_path: str | os.PathLike, time_limit_s: float, *,
-                env: Mapping[str, str] | None = None,
-                should_stop: Callable[[], bool] | None = None) -> tuple[int | None, float, bool]:
-    """Start ``argv`` in ``cwd`` (console output to ``log_path``) and wait at most ``time_limit_s``.
-
-    The one place where OpenFAST and TurbSim processes are started and waited for. The
-    process runs in its own session; its whole process group is killed on the time limit,
-    when ``should_stop`` (else the current cancellation check) says stop
-    (:class:`~dfsm_core.cancel.Cancelled` is raised), or when the caller is interrupted (a task's time limit, Ctrl-C).
-
-    Returns
-    -------
-    returncode : int or None
-        Exit status (None when killed on the time limit).
-    wall_s : float
-        Wall time [s].
-    timed_out : bool
-
-    Raises
-    ------
-    OSError
-        The process cannot be started.
-    """
-    t0 = _time.perf_counter()
-    with open(log_path, "wb") as log_fh:
-        proc = subprocess.Popen(list(argv), cwd=cwd, stdout=log_fh, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=dict(env) if env is not None else None,
-                                start_new_session=True)
-        stop = current_check(should_stop)
-        try:
-            rc = _wait(proc, time_limit_s, stop)
-        except subprocess.TimeoutExpired:
-            _kill_group(proc)
-            return None, _time.perf_counter() - t0, True
-        except BaseException:  # cancelled, or the caller interrupted: never leave it running
-            _kill_group(proc)
-            raise
-    return rc, _time.perf_counter() - t0, False
-
 
 def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | None = None,
                  time_limit_s: float = 7200.0, *, signals: Iterable[str] | None = None,
@@ -1235,8 +1172,6 @@ def run_openfast(fst_path: str | os.PathLike, executable: str | os.PathLike | No
     OpenFASTTimeout
         The time limit was reached (the process was killed).
     """
-    from .hf_backends import CaseResult
-    from ..io import read_run
 
     fst = _abs(fst_path)
     if not fst.is_file():

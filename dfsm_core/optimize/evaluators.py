@@ -24,7 +24,7 @@ Fidelities
       copies per point, stacked);
     - ``"openfast"``: the ``openfast`` executable on a case deck written from the template
       deck ``hf_options["deck"]`` per point and load case
-      (:class:`~dfsm_core.plants.hf_backends.OpenFASTBackend`), one run per case;
+      (:class:`~dfsm_core.hf.openfast.OpenFASTBackend`), one run per case;
     - ``"external"``: nothing runs here. The cases of a point are published as a request
       bundle (:meth:`ControllerEvaluator.hf_request_bundle`) and the uploaded OpenFAST
       outputs are scored with :meth:`ControllerEvaluator.score_run`; :meth:`evaluate` at
@@ -93,7 +93,7 @@ shared two-core machine for 10 load cases of 300 s at 0.05 s: one HF point 2.1 s
 point 2.3 s alone, 0.27 s per point in batches of 9-25 (the per-step overhead of the
 closed loop dominates, so batching is what makes the low fidelity cheap here).
 
-:func:`solve_subproblem_batched` is a trust-region subproblem solver built for that cost
+:func:`~dfsm_core.optimize.subproblem.solve_subproblem_batched` is a trust-region subproblem solver built for that cost
 model (few large LF batches, quadratic models robust to the rainflow noise), for
 ``run_multifidelity(..., solver=...)``.
 """
@@ -105,34 +105,43 @@ import dataclasses
 import hashlib
 import logging
 import math
-import os
-import sys
 import tempfile
 import threading
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from .. import __version__ as _LIB_VERSION
 from .._validation import DFSMError
-from ..control.base import Commands, Measurements
 from ..control.discon import DisconFile, read_discon
 from ..control.tuning import CONTROLLER_VARIABLES as _XC_NAMES
 from ..control.tuning import tuned_discon
 from ..dfsm import DFSM
+from ..hf.external import ExternalBackend, make_request_bundle
+from ..hf.openfast import OpenFASTBackend, iea15_initial_conditions
+from ..hf.openfast_runner import deck_fingerprint
 from ..loadcases import LoadCase, LoadCaseSet, rotor_averaged_wind
-from ..metrics import aep as _aep
-from ..metrics import damage_equivalent_load
 from ..plants.reference import ReferencePlant, ReferencePlantParams, default_rotor_performance
 from ..simulate import DFSMPlant, SimResult, simulate
 from ..timeseries import TimeSeries
 from ..turbine import RotorPerformance, read_rotor_performance
 from .cache import EvaluationCache, InMemoryCache, cache_key
-from .problem import FIDELITIES, EvalResult, Problem
-from .trust_region import Request, Subproblem, SubproblemResult
+from .problem import FIDELITIES, EvalResult
+from ._batched_control import _check_member_fast_rosco, _fast_rosco, _member_fast_rosco, _quiet_stdout, _StackedController
+from .scoring import (
+    CASE_METRIC_NAMES,
+    METRIC_NAMES,
+    CaseEvaluation,
+    EvaluatorError,
+    aggregate_cases,
+    case_label,
+    case_metrics,
+    failed_result,
+)
+from .scoring import jsonable as _jsonable
 
 __all__ = [
     "EvaluatorError",
@@ -146,7 +155,6 @@ __all__ = [
     "CaseEvaluation",
     "DEFAULT_CONTROLLER_POINT",
     "default_discon_path",
-    "solve_subproblem_batched",
 ]
 
 log = logging.getLogger(__name__)
@@ -158,11 +166,6 @@ PLANT_VARIABLE_NAMES: tuple[str, ...] = tuple(
     f.name for f in dataclasses.fields(ReferencePlantParams)
     if f.type in ("float", float) and f.name != "column_spacing_nominal"
 )
-#: Aggregated metrics of every :class:`EvalResult` (see the module docstring).
-METRIC_NAMES: tuple[str, ...] = ("del_t", "gen_speed_std", "overspeed_ratio", "power_mean", "aep",
-                                 "ptfm_pitch_max")
-#: Metrics of every entry of ``EvalResult.cases``.
-CASE_METRIC_NAMES: tuple[str, ...] = ("del", "gen_speed_std", "overspeed_ratio", "power_mean", "ptfm_pitch_max")
 #: High-fidelity backends available.
 HF_BACKENDS: tuple[str, ...] = ("reference", "openfast", "external")
 #: Options (``hf_options``) each HF backend takes: ``deck`` the OpenFAST template deck
@@ -179,57 +182,7 @@ HF_OPTIONS: dict[str, tuple[str, ...]] = {
 DEFAULT_CONTROLLER_POINT: dict[str, float] = {"omega_pc": 0.18, "zeta_pc": 2.2, "Fl_Kp": -4.9, "ptfm_freq": 0.2}
 
 _RECORD = ("twr_bs_my", "gen_speed", "gen_power", "ptfm_pitch")
-_TUNED = ("PC_GS_KP", "PC_GS_KI", "Fl_Kp", "F_FlCornerFreq")
 _LF_MEMO_SIZE = 4096
-
-
-class EvaluatorError(DFSMError):
-    """An evaluator is misconfigured or got a malformed point; the message names the field."""
-
-
-@dataclasses.dataclass
-class CaseEvaluation:
-    """One design point at one load case (high fidelity): its per-case metrics, or why it failed.
-
-    Attributes
-    ----------
-    metrics : dict of str to float or None
-        :data:`CASE_METRIC_NAMES` (``del`` [N m], ``gen_speed_std`` [rad/s],
-        ``overspeed_ratio`` [-], ``power_mean`` [W], ``ptfm_pitch_max`` [deg]); None when
-        the run failed before metrics could be computed.
-    reason : str or None
-        Why the case failed (None: it did not).
-    series : TimeSeries or None
-        The whole run (canonical SI signals), when kept.
-    detail : dict
-        JSON-ready facts added to the case's entry of ``EvalResult.cases`` (e.g.
-        ``failed_at`` [s]).
-    files : dict of str to str
-        Files the run left, by role (``"output"``: the OpenFAST output, ``"log"``), for the
-        caller to keep before the run's folder goes.
-    """
-
-    metrics: dict[str, float] | None
-    reason: str | None = None
-    series: TimeSeries | None = None
-    detail: dict = dataclasses.field(default_factory=dict)
-    files: dict[str, str] = dataclasses.field(default_factory=dict)
-
-    def failure(self) -> str | None:
-        """The reason of failure: ``reason``, else a missing or non-finite metric, else None."""
-        if self.reason is not None:
-            return self.reason
-        if self.metrics is None:
-            return "no metrics"
-        for k in CASE_METRIC_NAMES:
-            v = self.metrics.get(k)
-            if v is None or not math.isfinite(float(v)):
-                return f"metric {k!r} is not finite"
-        return None
-
-    @property
-    def failed(self) -> bool:
-        return self.failure() is not None
 
 
 def default_discon_path() -> Path:
@@ -246,211 +199,6 @@ def _rosco_version() -> str:
         return version("rosco")
     except Exception:  # noqa: BLE001 - informative only
         return "unknown"
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        return v if math.isfinite(v) else None
-    return v
-
-
-# ----------------------------------------------------------------------------- controllers
-class _StackedController:
-    """Several batched controllers driven as one batch (members concatenated in order)."""
-
-    def __init__(self, members: Sequence[Any]) -> None:
-        self.members = list(members)
-        self.n = int(sum(m.n for m in self.members))
-        self.dt = float(self.members[0].dt)
-        edges = np.cumsum([0] + [m.n for m in self.members])
-        self._slices = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
-
-    def _split(self, meas: Measurements) -> list[Measurements]:
-        out = []
-        for s in self._slices:
-            out.append(Measurements(time=meas.time[s], gen_speed=meas.gen_speed[s], rot_speed=meas.rot_speed[s],
-                                    gen_torque=meas.gen_torque[s], pitch=meas.pitch[s], wind=meas.wind[s],
-                                    nac_rot_acc=meas.nac_rot_acc[s], tt_acc=meas.tt_acc[s],
-                                    gen_power=meas.gen_power[s]))
-        return out
-
-    @staticmethod
-    def _join(cmds: list[Commands]) -> Commands:
-        return Commands(gen_torque=np.concatenate([c.gen_torque for c in cmds]),
-                        pitch=np.concatenate([c.pitch for c in cmds]))
-
-    def reset(self, meas: Measurements) -> Commands:
-        return self._join([m.reset(x) for m, x in zip(self.members, self._split(meas))])
-
-    def step(self, meas: Measurements) -> Commands:
-        return self._join([m.step(x) for m, x in zip(self.members, self._split(meas))])
-
-    def close(self) -> None:
-        for m in self.members:
-            with contextlib.suppress(Exception):
-                m.close()
-
-
-class _ScheduledPI:
-    """Pitch PI with per-member gain tables, fed the (clipped) scheduling pitch as ``kp``."""
-
-    def __init__(self, inner: Any, angles: np.ndarray, kp: np.ndarray, ki: np.ndarray) -> None:
-        self.inner = inner
-        self.angles = angles
-        self.kp = kp  # (n, n_gs)
-        self.ki = ki
-        self._rows = np.arange(kp.shape[0])
-
-    def gains(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        a = self.angles
-        if a.size == 1:
-            return self.kp[:, 0].copy(), self.ki[:, 0].copy()
-        xc = np.clip(x, a[0], a[-1])
-        j = np.clip(np.searchsorted(a, xc, side="right") - 1, 0, a.size - 2)
-        w = (xc - a[j]) / (a[j + 1] - a[j])
-        r = self._rows
-        kp = self.kp[r, j] + w * (self.kp[r, j + 1] - self.kp[r, j])
-        ki = self.ki[r, j] + w * (self.ki[r, j + 1] - self.ki[r, j])
-        return kp, ki
-
-    def step(self, err, kp, ki, lo, hi, i0, first):
-        kp_m, ki_m = self.gains(np.asarray(kp, dtype=float))
-        return self.inner.step(err, kp_m, ki_m, lo, hi, i0, first)
-
-    def __getattr__(self, name):  # e.g. the integrator state ``i``
-        return getattr(self.inner, name)
-
-
-def _member_fast_rosco_class():
-    from ..control.fast import FastRosco
-
-    class _MemberFastRosco(FastRosco):
-        """FastRosco whose tuned parameters (gain schedule, Fl_Kp, Fl filter) vary per member."""
-
-        _member = None
-
-        def set_members(self, angles, kp, ki, fl_kp, fl_w, fl_z) -> None:
-            c = self.params
-            if c.Fl_Mode > 0 and np.size(c.Fl_U) > 1:
-                raise EvaluatorError("per-member FastRosco needs a single Fl_Kp gain (Fl_n = 1)")
-            self._member = dict(angles=np.asarray(angles, float), kp=np.asarray(kp, float),
-                                ki=np.asarray(ki, float), fl_w=np.asarray(fl_w, float), fl_z=np.asarray(fl_z, float))
-            c.PC_GS_angles = self._member["angles"].copy()
-            c.PC_GS_KP = self._member["angles"].copy()  # identity table: interp returns the clipped pitch
-            c.PC_GS_KI = self._member["angles"].copy()
-            c.Fl_Kp = np.asarray(fl_kp, float)[None, :]
-            self._build()
-
-        def _build(self) -> None:
-            super()._build()
-            m = self._member
-            if m is None:
-                return
-            if self.params.Fl_Mode > 0:
-                self._f_fl_lp = type(self._f_fl_lp)(self.dt, m["fl_w"], m["fl_z"], self.n)
-            self._pi_pc = _ScheduledPI(self._pi_pc, m["angles"], m["kp"], m["ki"])
-
-        def gain_schedule(self, pitch):
-            if self._member is None:
-                return super().gain_schedule(pitch)
-            return self._pi_pc.gains(np.broadcast_to(np.asarray(pitch, float), (self.n,)))
-
-    return _MemberFastRosco
-
-
-def _fast_rosco(discon, dt, n, rotor):
-    from ..control.fast import FastRosco
-    return FastRosco(discon, dt, n, rotor=rotor)
-
-
-def _member_fast_rosco(discons: Sequence[DisconFile], dt: float, n_per: int, rotor) -> Any | None:
-    """One FastRosco for ``len(discons) * n_per`` members, or ``None`` when not applicable."""
-    base = discons[0]
-    for d in discons[1:]:
-        diff = set(base.differing_parameters(d))
-        if not diff <= set(_TUNED):
-            return None
-    angles = np.atleast_1d(np.asarray(base["PC_GS_angles"], float))
-    rep = lambda vals: np.repeat(np.asarray(vals, float), n_per, axis=0)  # noqa: E731
-    kp = rep([np.atleast_1d(np.asarray(d["PC_GS_KP"], float)) for d in discons])
-    ki = rep([np.atleast_1d(np.asarray(d["PC_GS_KI"], float)) for d in discons])
-    fl_kp = rep([float(np.atleast_1d(d["Fl_Kp"])[0]) for d in discons])
-    fl = [np.atleast_1d(np.asarray(d["F_FlCornerFreq"], float)) for d in discons]
-    fl_w = rep([f[0] for f in fl])
-    fl_z = rep([f[-1] for f in fl])
-    cls = _member_fast_rosco_class()
-    ctrl = cls(base, dt, n_per * len(discons), rotor=rotor)
-    ctrl.set_members(angles, kp, ki, fl_kp, fl_w, fl_z)
-    return ctrl
-
-
-def _check_member_fast_rosco(discons: Sequence[DisconFile], dt: float, rotor) -> str | None:
-    """Compare the per-member FastRosco with separate ones on a synthetic run; ``None`` if equal."""
-    try:
-        n_per = 2
-        joint = _member_fast_rosco(discons, dt, n_per, rotor)
-        if joint is None:
-            return "the tuned files differ in more than the tuned parameters"
-        sep = _StackedController([_fast_rosco(d, dt, n_per, rotor) for d in discons])
-        n = joint.n
-        rng = np.random.default_rng(0)
-        rated = 0.7916813478
-        base_w = np.tile(np.array([12.0, 16.0]), len(discons))
-        gs = np.full(n, rated)
-        pit = np.full(n, 0.1)
-        worst = 0.0
-        for k in range(400):
-            t = k * dt
-            meas = Measurements(time=np.full(n, t), gen_speed=gs, rot_speed=gs, gen_torque=np.full(n, 1.9e7),
-                                pitch=pit, wind=base_w + np.sin(0.3 * t), nac_rot_acc=0.02 * np.sin(0.2 * t + np.arange(n)),
-                                tt_acc=np.zeros(n), gen_power=np.full(n, 15e6))
-            a = joint.reset(meas) if k == 0 else joint.step(meas)
-            b = sep.reset(meas) if k == 0 else sep.step(meas)
-            worst = max(worst, float(np.max(np.abs(a.pitch - b.pitch))),
-                        float(np.max(np.abs(a.gen_torque - b.gen_torque)) / 2e7))
-            # crude closed loop so that the pitch loop and the schedule are exercised
-            pit = b.pitch
-            gs = rated * (1.0 + 0.08 * np.sin(0.5 * t) + 0.02 * rng.standard_normal(n) * 0.1) + 0.3 * (0.1 - pit)
-        if worst > 1e-9:
-            return f"per-member FastRosco differs from separate controllers by {worst:.3g}"
-        return None
-    except Exception as exc:  # noqa: BLE001 - any failure means: do not use it
-        return f"per-member FastRosco unavailable ({type(exc).__name__}: {exc})"
-
-
-@contextlib.contextmanager
-def _quiet_stdout(enabled: bool):
-    """Send file descriptor 1 to /dev/null (ROSCO prints a banner at every initialisation)."""
-    if not enabled:
-        yield
-        return
-    try:
-        sys.stdout.flush()
-    except Exception:  # noqa: BLE001
-        pass
-    try:
-        saved = os.dup(1)
-    except OSError:
-        yield
-        return
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        try:
-            from ..control import rosco as _rosco
-            _rosco._flush_fortran_units()
-        except Exception:  # noqa: BLE001 - flushing is best effort
-            pass
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
 
 
 # ----------------------------------------------------------------------------- evaluator
@@ -762,26 +510,22 @@ class ControllerEvaluator:
         return out
 
     def _hf_backend(self):
-        """The :mod:`dfsm_core.plants.hf_backends` object of an ``openfast``/``external`` evaluator."""
+        """The HF backend object (:mod:`dfsm_core.hf`) of an ``openfast``/``external`` evaluator."""
         if self._backend_obj is None:
-            from ..plants import hf_backends
-
             o = self.hf_options
             if self.hf_backend == "openfast":
-                from ..plants.openfast_runner import deck_fingerprint
-
                 version = o.get("version")
                 if version is not None:
                     version = f"{version}+deck-{deck_fingerprint(o['deck'])[:12]}"
                 deck_options = {}
                 if o.get("initial_conditions") == "iea15":
-                    deck_options["initial_conditions"] = hf_backends.iea15_initial_conditions
-                self._backend_obj = hf_backends.OpenFASTBackend(
+                    deck_options["initial_conditions"] = iea15_initial_conditions
+                self._backend_obj = OpenFASTBackend(
                     o["deck"], executable=o.get("executable"), time_limit_s=o.get("time_limit_s", 7200.0),
                     discon_template=self.template, version=version, signals=None, deck_options=deck_options)
             elif self.hf_backend == "external":
-                self._backend_obj = hf_backends.ExternalBackend(o.get("deck"), version=o.get("version", "recorded"),
-                                                                discon_template=self.template)
+                self._backend_obj = ExternalBackend(o.get("deck"), version=o.get("version", "recorded"),
+                                                   discon_template=self.template)
             else:  # pragma: no cover - the reference plant runs in this module
                 raise EvaluatorError("the reference backend runs in the evaluator itself")
         return self._backend_obj
@@ -1095,23 +839,15 @@ class ControllerEvaluator:
     # ------------------------------------------------------------------ metrics
     @staticmethod
     def _failed(reason: str) -> EvalResult:
-        return EvalResult(metrics={m: float("nan") for m in METRIC_NAMES}, cases=[], reason=reason)
+        return failed_result(reason)
 
     def _case_label(self, c: LoadCase) -> str:
-        return f"w{c.mean_wind:g}_s{c.seed}"
+        return case_label(c)
 
     def _case_values(self, time_s: np.ndarray, mz: np.ndarray, gs: np.ndarray, power: np.ndarray,
                      pitch: np.ndarray, transient: float, dt: float, rated: float) -> CaseEvaluation:
-        """Per-case metrics of one run after its transient (the one formula of every fidelity)."""
-        keep = time_s >= time_s[0] + transient - 1e-9
-        gk = gs[keep]
-        vals = {"del": float(damage_equivalent_load(mz[keep], dt, m=self.wohler_m)),
-                "gen_speed_std": float(np.std(gk)),
-                "overspeed_ratio": float(np.max(gk) / rated),
-                "power_mean": float(np.mean(power[keep])),
-                "ptfm_pitch_max": float(np.degrees(np.max(pitch[keep])))}
-        bad = [k for k, v in vals.items() if not math.isfinite(v)]
-        return CaseEvaluation(vals, reason=f"metric {bad[0]!r} is not finite" if bad else None)
+        """Per-case metrics of one run after its transient (:func:`~dfsm_core.optimize.scoring.case_metrics`)."""
+        return case_metrics(time_s, mz, gs, power, pitch, transient, dt, rated, wohler_m=self.wohler_m)
 
     def _rated(self, plant: Mapping[str, float]) -> float:
         return float(ReferencePlantParams(**plant).turbine.rated_gen_speed)
@@ -1131,74 +867,17 @@ class ControllerEvaluator:
         return self.aggregate(out)
 
     def aggregate(self, cases: Sequence[CaseEvaluation | Mapping[str, Any] | None]) -> EvalResult:
-        """The point's :class:`EvalResult` from one :class:`CaseEvaluation` per load case of the set.
-
-        Parameters
-        ----------
-        cases : sequence of CaseEvaluation
-            In the order of :attr:`load_cases`. A plain mapping is taken as the metrics of a
-            successful case; None as a failed one.
-
-        Returns
-        -------
-        EvalResult
-            The aggregates of the module docstring (*Metrics*), ``cases`` the per-case
-            detail; when any case failed, NaN aggregates and the reason of the first failed
-            case (``"load case w14_s14001: ..."``, with the count when several failed).
+        """The point's :class:`EvalResult` from one :class:`CaseEvaluation` per load case of the set
+        (:func:`~dfsm_core.optimize.scoring.aggregate_cases` with this evaluator's
+        ``seed_aggregate`` and ``normalize_weights``).
 
         Raises
         ------
         EvaluatorError
             Not one entry per load case.
         """
-        lcs = list(self.load_cases)
-        if len(cases) != len(lcs):
-            raise EvaluatorError(f"aggregate: {len(cases)} case result(s) for {len(lcs)} load case(s)")
-        items = []
-        for r in cases:
-            if r is None:
-                r = CaseEvaluation(None, "no result")
-            elif not isinstance(r, CaseEvaluation):
-                r = CaseEvaluation({k: float(v) if v is not None else math.nan for k, v in dict(r).items()})
-            items.append(r)
-        details = []
-        first_fail, n_fail = None, 0
-        for c, r, w in zip(lcs, items, self.load_cases.weights):
-            label = self._case_label(c)
-            d = {"case": label, "mean_wind": c.mean_wind, "seed": c.seed, "weight": float(w)}
-            why = r.failure()
-            if why is not None:
-                n_fail += 1
-                first_fail = first_fail or f"load case {label}: {why}"
-                d.update({"failed": True, **r.detail, "reason": why})
-            else:
-                d["failed"] = False
-            for k in CASE_METRIC_NAMES:
-                if r.metrics is not None and k in r.metrics:
-                    d[k] = _jsonable(r.metrics[k])
-            details.append(d)
-        if first_fail is not None:
-            more = f" ({n_fail} of {len(lcs)} cases failed)" if n_fail > 1 else ""
-            return EvalResult(metrics={m: float("nan") for m in METRIC_NAMES}, cases=details,
-                              reason=first_fail + more)
-        per = {m: np.array([float(r.metrics[m]) for r in items]) for m in CASE_METRIC_NAMES}
-        winds = np.array([c.mean_wind for c in lcs])
-        weights = np.asarray(self.load_cases.weights, dtype=float)
-        uw = np.unique(winds)
-        p = np.array([weights[winds == w].sum() for w in uw])
-        agg = np.mean if self.seed_aggregate == "mean" else np.max
-        by_w = {k: np.array([agg(per[k][winds == w]) for w in uw]) for k in ("del", "gen_speed_std")}
-        power_w = np.array([np.mean(per["power_mean"][winds == w]) for w in uw])
-        norm = p.sum() if self.normalize_weights and p.sum() > 0 else 1.0
-        metrics = {
-            "del_t": float(by_w["del"] @ p / norm),
-            "gen_speed_std": float(by_w["gen_speed_std"] @ p / norm),
-            "overspeed_ratio": float(np.max(per["overspeed_ratio"])),
-            "power_mean": float(power_w @ p / norm),
-            "aep": float(_aep(power_w, p, unit="MWh")) if p.sum() <= 1 + 1e-9 else float("nan"),
-            "ptfm_pitch_max": float(np.max(per["ptfm_pitch_max"])),
-        }
-        return EvalResult(metrics=metrics, cases=details)
+        return aggregate_cases(self.load_cases, cases, seed_aggregate=self.seed_aggregate,
+                               normalize_weights=self.normalize_weights)
 
     # ------------------------------------------------------------------ per load case
     def score_run(self, series: TimeSeries, load_case: LoadCase, point: Mapping[str, float] | None = None, *,
@@ -1326,20 +1005,18 @@ class ControllerEvaluator:
                           content_keys: Sequence[str] | None = None, request_id: str | None = None) -> Path:
         """Write the request bundle (``.zip``) of ``point`` at ``load_cases`` for HF results run elsewhere.
 
-        The bundle (:func:`dfsm_core.plants.external.make_request_bundle`) holds the tuned
+        The bundle (:func:`dfsm_core.hf.external.make_request_bundle`) holds the tuned
         DISCON.IN of the point, per case the wind and wave inputs (and, with
         ``hf_options["deck"]``, a case deck) and ``manifest.json`` naming the output file
         expected per case and the channels it must hold; ``content_keys`` (one per case)
         tie the uploads to the evaluations they answer.
         """
-        from ..plants import external
-
         if self.hf_backend != "external":
             raise EvaluatorError(f"hf_request_bundle: only for hf_backend 'external' (this one is {self.hf_backend!r})")
         _, plant = self.split_point(point)
         if plant:
             raise EvaluatorError(f"point: plant variables {sorted(plant)} cannot be requested from OpenFAST runs")
-        return external.make_request_bundle(
+        return make_request_bundle(
             self.hf_design(point), list(load_cases), self.hf_options.get("deck"), out_dir=out_dir,
             discon_template=self.template, backend_version=self.hf_options.get("version", "recorded"),
             content_keys=content_keys, request_id=request_id)
@@ -1360,194 +1037,3 @@ class ControllerEvaluator:
                 f"hf={self.hf_backend!r}, lf={'DFSM' if self.model is not None else None}+{self.low_controller})")
 
 
-# ----------------------------------------------------------------------------- subproblem solver
-def _quad_features(d: np.ndarray) -> np.ndarray:
-    """``[1, d_i, d_i d_j (i <= j)]`` of rows ``d`` (shape (k, n))."""
-    k, n = d.shape
-    cols = [np.ones(k)] + [d[:, i] for i in range(n)]
-    cols += [d[:, i] * d[:, j] for i in range(n) for j in range(i, n)]
-    return np.stack(cols, axis=1)
-
-
-def _design(center: np.ndarray, half: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
-    """Axis points ``c +- h e_i`` and the ``2^n`` corners (a fraction of them for n > 5), in the box."""
-    n = center.size
-    pts = []
-    for i in range(n):
-        for sg in (1.0, -1.0):
-            p = center.copy()
-            p[i] += sg * half[i]
-            pts.append(p)
-    if n <= 5:
-        signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * n, indexing="ij")).reshape(n, -1).T
-    else:  # a deterministic spread of 2 n^2 sign patterns
-        rng = np.random.default_rng(12345)
-        signs = rng.choice([-1.0, 1.0], size=(2 * n * n, n))
-    pts += [center + s * half for s in signs]
-    return [np.clip(p, lo, hi) for p in pts]
-
-
-def solve_subproblem_batched(subproblem: Subproblem | Request | Mapping,
-                             evaluate_low: Callable[[list[dict]], list[EvalResult]] | Any, *,
-                             rounds: int = 3, shrink: float = 0.5, line_points: int = 3) -> SubproblemResult:
-    """Solve a trust-region subproblem with few, large batches of low-fidelity evaluations.
-
-    Drop-in replacement of :func:`~dfsm_core.optimize.trust_region.solve_subproblem` for
-    :func:`~dfsm_core.optimize.drivers.run_multifidelity` (``solver=``) when a batch of LF
-    points costs little more than one (as with :class:`ControllerEvaluator`: 25 points
-    cost about 3x one point) and the LF metrics are slightly noisy (rainflow DEL).
-
-    Each round evaluates, in one batch, a central-composite design (``c +- h e_i`` and the
-    ``2^n`` corners) of half-width ``h`` around the current best point, fits a quadratic
-    model of every scaled value (objective and constraints) by least squares on the points
-    of the round's box, minimizes the corrected model merit ``q_f + e_f + penalty *
-    sum(max(q_g + e_g, 0))`` over the box (elastic SLSQP from the best points), and
-    evaluates, in a second batch, the model minimizer and ``line_points - 1`` points on the
-    segment towards it. The next round is centred at the best evaluated point with ``h``
-    shrunk by ``shrink``. ``h`` starts at the trust radius. The candidate is the evaluated
-    point with the lowest corrected merit (the centre when nothing beats it), so the result
-    obeys the contract of the default solver. Deterministic.
-
-    Parameters
-    ----------
-    subproblem : Subproblem, Request or dict
-        The ``"lf_subproblem"`` request (or its payload).
-    evaluate_low : callable or Evaluator
-        ``f(points) -> list[EvalResult]`` at low fidelity, or an Evaluator.
-    rounds : int
-        Design rounds (each costs two LF batches).
-    shrink : float
-        Half-width factor between rounds.
-    line_points : int
-        Points evaluated per round on the segment from the round's centre to the model
-        minimizer (the minimizer included).
-
-    Returns
-    -------
-    SubproblemResult
-    """
-    from scipy.optimize import minimize
-
-    if isinstance(subproblem, Request):
-        subproblem = subproblem.subproblem
-    if isinstance(subproblem, Mapping):
-        subproblem = Subproblem.from_dict(subproblem)
-    sub = subproblem
-    prob = Problem.from_dict(sub.problem)
-    names = prob.metric_names
-    n = prob.n_vars
-    m = prob.n_constraints
-    c = np.asarray(sub.center, dtype=float)
-    lo = np.asarray(sub.lower, dtype=float)
-    hi = np.asarray(sub.upper, dtype=float)
-    lfc = np.asarray(sub.lf_center, dtype=float)
-    mu = float(sub.penalty)
-
-    def corr(u):
-        return sub.correction(u)
-
-    def merit(v):
-        return float(v[0] + mu * np.sum(np.maximum(v[1:], 0.0)))
-
-    def key(u):
-        return tuple(np.round(u, 12).tolist())
-
-    store: dict[tuple, list] = {key(c): [c.copy(), lfc.copy(), None]}
-    n_calls = 0
-    messages = []
-
-    def batch(us: list[np.ndarray]) -> None:
-        nonlocal n_calls
-        missing: dict[tuple, np.ndarray] = {}
-        for u in us:
-            k = key(u)
-            if k not in store and k not in missing:
-                missing[k] = u
-        if not missing:
-            return
-        pts = list(missing.values())
-        call = evaluate_low.evaluate if hasattr(evaluate_low, "evaluate") else None
-        raw = call([prob.from_unit(u) for u in pts], "low") if call else evaluate_low([prob.from_unit(u) for u in pts])
-        res = prob.check_results(raw, len(pts), "low")
-        n_calls += len(pts)
-        for (k, u), r in zip(missing.items(), res):
-            ok = r.failure_reason(names) is None
-            store[k] = [u.copy(), prob.scaled(r.metrics) if ok else None,
-                        {q: r.metrics[q] for q in names} if ok else None]
-
-    def best_entry():
-        best, best_m = None, math.inf
-        for k, (u, v, _) in store.items():
-            if v is None or np.any(u < lo - 1e-12) or np.any(u > hi + 1e-12):
-                continue
-            mv = merit(v + corr(u))
-            if mv < best_m:
-                best, best_m = k, mv
-        return best, best_m
-
-    center = c.copy()
-    half = np.maximum(hi - lo, 0.0) / 2.0
-    half = np.minimum(np.full(n, float(sub.radius)), np.maximum(half, 1e-12))
-    for rnd in range(max(1, int(rounds))):
-        blo = np.maximum(lo, center - half)
-        bhi = np.minimum(hi, center + half)
-        batch(_design(center, half, blo, bhi))
-        inside = [(u, v) for u, v, _ in store.values()
-                  if v is not None and np.all(u >= blo - 1e-12) and np.all(u <= bhi + 1e-12)]
-        scale = np.where(half > 0, half, 1.0)
-        if len(inside) >= (n + 1) * (n + 2) // 2 + 1:
-            D = np.array([(u - center) / scale for u, _ in inside])
-            V = np.array([v for _, v in inside])
-            F = _quad_features(D)
-            coef = np.linalg.lstsq(F, V, rcond=None)[0]
-
-            def model(u, coef=coef):
-                return _quad_features(((u - center) / scale)[None])[0] @ coef + corr(u)
-        else:  # too few usable points (failures): a linear model
-            D = np.array([(u - center) / scale for u, _ in inside])
-            V = np.array([v for _, v in inside])
-            F = np.hstack([np.ones((len(inside), 1)), D])
-            coef = np.linalg.lstsq(F, V, rcond=None)[0]
-
-            def model(u, coef=coef):
-                return np.concatenate([[1.0], (u - center) / scale]) @ coef + corr(u)
-
-        def fun(z):
-            return float(model(z[:n])[0] + mu * np.sum(z[n:]))
-
-        def con(z):
-            return z[n:] - model(z[:n])[1:]
-
-        bounds = [(float(a), float(b)) for a, b in zip(blo, bhi)] + [(0.0, None)] * m
-        starts = [center]
-        bk, _ = best_entry()
-        if bk is not None and key(center) != bk:
-            starts.append(store[bk][0])
-        best_u, best_val = None, math.inf
-        for s0 in starts:
-            z0 = np.concatenate([np.clip(s0, blo, bhi), np.maximum(model(np.clip(s0, blo, bhi))[1:], 0.0)])
-            try:
-                res = minimize(fun, z0, method="SLSQP", bounds=bounds,
-                               constraints=[{"type": "ineq", "fun": con}] if m else [],
-                               options={"maxiter": 200, "ftol": 1e-10})
-                zu = np.clip(res.x[:n], blo, bhi)
-                val = merit(model(zu))
-                messages.append(str(res.message))
-            except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
-                messages.append(f"SLSQP stopped: {exc}")
-                continue
-            if val < best_val:
-                best_u, best_val = zu, val
-        if best_u is not None:
-            k = max(1, int(line_points))
-            batch([center + (best_u - center) * (j / k) for j in range(1, k + 1)])
-        bk, _ = best_entry()
-        center = store[bk][0].copy() if bk is not None else center
-        half = half * shrink
-    bk, bm = best_entry()
-    if bk is None or merit(lfc + corr(c)) <= bm:
-        return SubproblemResult(candidate=tuple(float(v) for v in c), metrics=None, n_lf=n_calls,
-                                message="batched: no point better than the centre; " + "; ".join(messages[-2:]))
-    u, _, metrics = store[bk]
-    return SubproblemResult(candidate=tuple(float(v) for v in u), metrics=metrics, n_lf=n_calls,
-                            message=f"batched quadratic model, {rounds} round(s); " + "; ".join(messages[-1:]))

@@ -77,7 +77,7 @@ def test_a_cancelled_openfast_run_is_killed(tmp_path, deck_fst, tuned, fake_open
     within about 0.5 s of saying stop; the case files are kept and marked."""
     import json
 
-    from dfsm_core.plants.openfast_runner import CASE_MARKER, run_openfast, write_case_deck
+    from dfsm_core.hf.openfast_runner import CASE_MARKER, run_openfast, write_case_deck
 
     fake_openfast.setenv("FAKE_OPENFAST_MODE", "hang")
     case = write_case_deck(deck_fst, tmp_path / "case", tuned, LC, validate=False)

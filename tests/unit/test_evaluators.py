@@ -217,7 +217,7 @@ def test_per_case_evaluation_and_aggregate_reproduce_the_batched_evaluation(temp
 def test_external_backend_scores_uploaded_runs_and_refuses_to_simulate(template, openfast_dir, tmp_path):
     from dfsm_core.io import read_run
     from dfsm_core.metrics import damage_equivalent_load
-    from dfsm_core.plants.external import read_manifest
+    from dfsm_core.hf.external import read_manifest
 
     lcs = dlc16_set([14.0], 1, 400.0, 0.05, transient=100.0, edges=[13.0, 15.0])
     ev = ControllerEvaluator(lcs, template=template, hf_backend="external", hf_options={"version": "openfast-5.0.0"})

@@ -22,7 +22,7 @@ from dfsm_core.control.discon import DisconFile, read_discon
 from dfsm_core.control.rosco import default_library_path
 from dfsm_core.io import read_run, write_openfast_text
 from dfsm_core.loadcases import LoadCase
-from dfsm_core.plants.external import (
+from dfsm_core.hf.external import (
     DEFAULT_SIGNALS,
     MANIFEST_FORMAT,
     UploadError,
@@ -31,15 +31,8 @@ from dfsm_core.plants.external import (
     make_request_bundle,
     read_manifest,
 )
-from dfsm_core.plants.hf_backends import (
-    AsyncHFBackend,
-    HFBackend,
-    HFBackendError,
-    available_backends,
-    case_content_key,
-    get_backend,
-    split_design,
-)
+from dfsm_core.hf.base import AsyncHFBackend, HFBackend, HFBackendError, case_content_key, split_design
+from dfsm_core.hf.registry import available_backends, get_backend
 
 pytestmark = pytest.mark.shared_data
 
@@ -305,7 +298,7 @@ def test_reference_backend_is_a_labelled_stand_in(tmp_path, discon_path):
 def test_uploads_must_show_the_bundle_inputs_of_their_case(tmp_path, real_request):
     """Provenance: a run made from the bundle's inputs passes; the same run under another case, or a
     run of the same mean wind but other wind or waves, is refused naming the file and the channel."""
-    from dfsm_core.plants.external import PROVENANCE, check_inputs
+    from dfsm_core.hf.external import PROVENANCE, check_inputs
     from tests.fixtures.stand_in_runs import stand_in_run
 
     _, m = real_request

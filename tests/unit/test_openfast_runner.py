@@ -26,8 +26,9 @@ from dfsm_core.control.discon import read_discon
 from dfsm_core.control.rosco import default_library_path
 from dfsm_core.control.tuning import tuned_discon
 from dfsm_core.loadcases import LoadCase
-from dfsm_core.plants.hf_backends import case_content_key, get_backend
-from dfsm_core.plants.openfast_runner import (
+from dfsm_core.hf.base import case_content_key
+from dfsm_core.hf.registry import get_backend
+from dfsm_core.hf.openfast_runner import (
     CASE_MARKER,
     DeckError,
     OpenFASTError,

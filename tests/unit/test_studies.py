@@ -202,7 +202,7 @@ def test_multifidelity_study_solver_converges_and_reports_it():
     says it did not, with the reason."""
     from dfsm_core.optimize import (Constraint, FunctionEvaluator, Objective, Problem, TrustRegionOptions, Variable,
                                     run_multifidelity)
-    from dfsm_core.optimize.evaluators import solve_subproblem_batched
+    from dfsm_core.optimize.subproblem import solve_subproblem_batched
 
     problem = Problem((Variable("a", 0.0, 1.0, 0.9), Variable("b", 0.0, 1.0, 0.9)), (Objective("f", scale=1.0),),
                       (Constraint("g", upper=1.5),))

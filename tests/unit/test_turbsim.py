@@ -119,7 +119,7 @@ def test_openfast_reads_the_field_and_the_dfsm_side_wind_matches(field_store, op
     is the field's hub series (no time shift: periodic field), and the rotor average the DFSM
     is driven by follows the run's free rotor-averaged wind (RtVAvgxh + hub velocity)."""
     from dfsm_core.identify import free_rotor_wind
-    from dfsm_core.plants.hf_backends import OpenFASTBackend, iea15_initial_conditions
+    from dfsm_core.hf.openfast import OpenFASTBackend, iea15_initial_conditions
 
     lc = LoadCase(**CASE)
     be = OpenFASTBackend(openfast_deck, executable=str(openfast_exe), time_limit_s=600,
