@@ -281,7 +281,7 @@ def _pg_database(stack: ExitStack, admin_url: str) -> str:
     from sqlalchemy.engine import make_url
     from sqlalchemy.pool import NullPool
 
-    from service.config import normalize_database_url
+    from service.store.settings import normalize_database_url
 
     admin = make_url(normalize_database_url(admin_url))
     engine = create_engine(admin, isolation_level="AUTOCOMMIT", poolclass=NullPool, connect_args={"connect_timeout": 5})

@@ -64,12 +64,12 @@ def main(argv=None) -> dict:
     from sqlalchemy.engine import make_url
     from sqlalchemy.pool import NullPool
 
-    from service.db import repository as repo
-    from service.db.models import Evaluation
-    from service.db.schema import upgrade
-    from service.db.session import make_engine, make_session_factory, session_scope
+    from service.store import repository as repo
+    from service.store.models import Evaluation
+    from service.store.schema import upgrade
+    from service.store.session import make_engine, make_session_factory, session_scope
     from dfsm_core.study_spec import FileAccess
-    from service.studies_service import kick, submit_study
+    from service.orchestration.studies import kick, submit_study
     from workers.celery_app import make_celery
     from workers.dispatch import CeleryDispatcher
 
@@ -92,7 +92,7 @@ def main(argv=None) -> dict:
                "DFSM_OPENFAST": str(exe), "DFSM_HEARTBEAT_S": "2", "DFSM_SWEEP_INTERVAL_S": "2",
                "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
         os.environ["DFSM_REDIS_KEY_PREFIX"] = prefix
-        from workers.config import get_worker_settings
+        from service.store.worker_settings import get_worker_settings
 
         get_worker_settings.cache_clear()
         dispatcher = CeleryDispatcher(make_celery(REDIS))
@@ -140,7 +140,7 @@ def main(argv=None) -> dict:
                   f"({3600 * len(snap) / span:.0f} runs/h; mean run {sum(per_run) / len(per_run):.0f} s); "
                   f"load {load0[0]:.1f} -> {load1[0]:.1f}" + (f"; FAILED: {failed[0][:300]}" if failed else ""))
             with session_scope(sessions) as s:
-                from service.studies_service import cancel_study
+                from service.orchestration.studies import cancel_study
 
                 try:
                     cancel_study(s, team.id, sid)

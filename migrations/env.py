@@ -3,7 +3,7 @@
 Where the database comes from, in order:
 
 1. a connection handed over in ``config.attributes["connection"]`` (what
-   :func:`service.db.schema.upgrade` and the tests do; the caller owns the transaction);
+   :func:`service.store.schema.upgrade` and the tests do; the caller owns the transaction);
 2. ``sqlalchemy.url`` of the Alembic config (``alembic_config(url)`` or an ini file);
 3. the service settings (``DFSM_DATABASE_URL`` / ``DATABASE_URL``, or the embedded default).
 
@@ -16,7 +16,7 @@ from logging.config import fileConfig
 from alembic import context
 from sqlalchemy.pool import NullPool
 
-from service.db.models import Base
+from service.store.models import Base
 
 config = context.config
 target_metadata = Base.metadata
@@ -26,7 +26,7 @@ if config.config_file_name is not None and config.attributes.get("configure_logg
 
 
 def _url() -> str:
-    from service.config import Settings, normalize_database_url
+    from service.store.settings import Settings, normalize_database_url
 
     url = config.get_main_option("sqlalchemy.url")
     if url:
@@ -63,7 +63,7 @@ def run_migrations_online() -> None:
     if connection is not None:
         _run_on(connection)
         return
-    from service.db.session import make_engine
+    from service.store.session import make_engine
 
     engine = make_engine(_url(), poolclass=NullPool)
     try:

@@ -1,7 +1,7 @@
 """The FastAPI application: ``create_app(settings)``, everything under ``/v1``, docs at ``/docs``.
 
 ``create_app`` refuses to build an app on a database whose schema is missing or not at the
-head of the shipped migrations (:class:`~service.db.schema.SchemaError`, whose message
+head of the shipped migrations (:class:`~service.store.schema.SchemaError`, whose message
 names ``dfsm db upgrade``); it never creates tables itself.
 
 Every error answer is RFC 9457 problem details (``application/problem+json``:
@@ -10,8 +10,8 @@ Every error answer is RFC 9457 problem details (``application/problem+json``:
 
 - 401 ``Invalid or missing API key``;
 - 404 with a fixed detail per resource (``Dataset not found``) for a missing id and for
-  another team's id alike (:class:`~service.db.repository.NotFound`);
-- 409 for conflicts (:class:`~service.db.repository.Conflict`, stale optimizer state, an HF
+  another team's id alike (:class:`~service.store.repository.NotFound`);
+- 409 for conflicts (:class:`~service.store.repository.Conflict`, stale optimizer state, an HF
   request that is already answered, an ``Idempotency-Key`` reused with another request);
 - 413 for a body beyond ``DFSM_MAX_BODY_BYTES`` (JSON; refused before it is parsed) or an
   upload beyond ``DFSM_MAX_UPLOAD_BYTES``; 415 for uploads that are not multipart;
@@ -31,14 +31,15 @@ from typing import Optional
 from fastapi import FastAPI
 
 from . import __version__
-from .artifacts import ArtifactStore
-from .config import Settings, get_settings
-from .db.schema import check_schema
-from .db.session import make_engine, make_read_session_factory, make_session_factory
+from .store.artifacts import ArtifactStore
+from .store.settings import Settings, get_settings
+from .store.schema import check_schema
+from .store.session import make_engine, make_read_session_factory, make_session_factory
 from .deps import Database
 from .problems import BodyLimit, CatchAll, install_problem_handlers, problem_openapi
 from .routes import datasets, evaluations, health, hf_requests, studies, teams
 from .routes import models as models_routes
+from .wiring import make_dispatcher
 
 __all__ = ["create_app", "API_PREFIX"]
 
@@ -59,7 +60,7 @@ def _preload_request_imports(settings: Settings) -> None:
     """Import now what the first requests would otherwise import.
 
     ``POST /v1/studies`` validates the specification with the study layer, which
-    :mod:`service.studies_service` and :mod:`workers.study_specs` import lazily (the CLI's
+    :mod:`service.orchestration.studies` and :mod:`service.orchestration.study_specs` import lazily (the CLI's
     numerical commands must not pay for it), and the first Celery message loads kombu's Redis
     transport. Imported inside a request they take 1-2 s of CPU holding the GIL (NumPy,
     SciPy, Numba, the optimizer) and stall every request of the process meanwhile: polls of
@@ -67,7 +68,7 @@ def _preload_request_imports(settings: Settings) -> None:
     before it serves.
     """
     import dfsm_core.studies  # noqa: F401
-    import workers.study_specs  # noqa: F401
+    import service.orchestration.study_specs  # noqa: F401
 
     if settings.redis_url:
         import kombu.transport.redis  # noqa: F401
@@ -158,7 +159,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
 
     Raises
     ------
-    service.db.schema.SchemaError
+    service.store.schema.SchemaError
         The database has no schema or an old one (the message says to run ``dfsm db upgrade``).
     sqlalchemy.exc.OperationalError
         The database cannot be reached.
@@ -195,6 +196,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     app.state.db = Database(engine=engine, sessions=make_session_factory(engine))
     app.state.read_sessions = make_read_session_factory(engine)  # the GET routes' (autocommit)
     app.state.artifacts = store
+    app.state.make_dispatcher = make_dispatcher  # the routes build the dispatcher with it on start
     install_problem_handlers(app)
     for module in (health, teams, datasets, studies, evaluations, hf_requests):
         app.include_router(module.router, prefix=API_PREFIX)

@@ -11,18 +11,17 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.markup import escape
 from rich.table import Table
 
+from .cli_common import _controller_factory, _controller_output_to_stderr, _fail, _load_spec, err, out
+
 app = typer.Typer(rich_markup_mode=None, add_completion=False, no_args_is_help=True,
                   help="DFSM multi-fidelity optimization: fit surrogates of floating wind turbines.")
-err = Console(stderr=True)
 
 #: ``dfsm simulate`` refuses mean winds further than this outside the model's bins [m/s].
 SIMULATE_WIND_MARGIN = 1.0
-out = Console(width=None if sys.stdout.isatty() else 160)
 
 
 def _version(value: bool) -> None:
@@ -44,25 +43,6 @@ def _main(version: bool = typer.Option(False, "--version", callback=_version, is
                                        help="Print the version and exit.")) -> None:
     """DFSM multi-fidelity optimization: fit surrogates of floating wind turbines, run studies,
     talk to the service (DFSM_URL, DFSM_API_KEY)."""
-
-
-def _fail(msg: str) -> None:
-    err.print(f"[bold red]error:[/] {msg}")
-    raise typer.Exit(code=2)
-
-
-def _load_spec(path: Optional[Path]) -> dict:
-    if path is None:
-        return {}
-    import yaml
-
-    try:
-        d = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
-        _fail(f"{path}: cannot read fit spec ({exc})")
-    if not isinstance(d, dict):
-        _fail(f"{path}: a fit spec must be a mapping of FitSpec fields")
-    return d
 
 
 @app.command()
@@ -165,29 +145,6 @@ def _labelled(item: str) -> tuple[Optional[str], Path]:
         if label.strip() and path:
             return label.strip(), Path(path)
     return None, Path(item)
-
-
-def _controller_output_to_stderr():
-    """ROSCO prints its banner and warnings on the process's stdout (file descriptor 1):
-    forward them to stderr, so stdout holds only what the command prints (one JSON document
-    with ``--json``)."""
-    from dfsm_core.control.rosco import forward_stdout
-
-    return forward_stdout(2)
-
-
-def _controller_factory(kind: str, discon: Path):
-    if not discon.exists():
-        _fail(f"--discon: file not found: {discon}")
-    if kind == "rosco":
-        from dfsm_core.control.rosco import RoscoController
-
-        return lambda dt, n: RoscoController(discon, dt, n=n)
-    if kind == "fast":
-        from dfsm_core.control.fast import FastRosco
-
-        return lambda dt, n: FastRosco(discon, dt, n)
-    _fail(f"--controller must be 'rosco' or 'fast'; got {kind!r}")
 
 
 @app.command()

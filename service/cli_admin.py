@@ -25,6 +25,9 @@ from typing import Optional
 import typer
 from rich.console import Console
 
+from .cli_client import register as register_client
+from .cli_common import EXIT_INFEASIBLE, _converged_text, _fmt, optimum_table
+
 __all__ = ["register"]
 
 err = Console(stderr=True, soft_wrap=True)
@@ -45,7 +48,7 @@ def _fail(msg: str) -> None:
 def _settings(url: Optional[str] = None):
     from pydantic import ValidationError
 
-    from .config import Settings
+    from .store.settings import Settings
 
     try:
         return Settings(database_url=url) if url else Settings()
@@ -57,8 +60,8 @@ def _checked_sessions(settings):
     """A session factory on a reachable database whose schema is at head (else exit 2)."""
     from sqlalchemy.exc import OperationalError
 
-    from .db.schema import SchemaError, check_schema
-    from .db.session import make_engine, make_session_factory, redact_url
+    from .store.schema import SchemaError, check_schema
+    from .store.session import make_engine, make_session_factory, redact_url
 
     engine = make_engine(settings.database_url)
     try:
@@ -80,8 +83,8 @@ def db_upgrade(
     """Create or upgrade the schema by applying the shipped migrations."""
     from sqlalchemy.exc import SQLAlchemyError
 
-    from .db.schema import head_revisions, upgrade
-    from .db.session import redact_url
+    from .store.schema import head_revisions, upgrade
+    from .store.session import redact_url
 
     settings = _settings(url)
     try:
@@ -99,8 +102,8 @@ def db_current(url: Optional[str] = typer.Option(None, "--url", help=_URL_HELP))
     """Print the database's schema revision and the head; exit 1 when they differ."""
     from sqlalchemy.exc import OperationalError
 
-    from .db.schema import UPGRADE_COMMAND, schema_status
-    from .db.session import make_engine, redact_url
+    from .store.schema import UPGRADE_COMMAND, schema_status
+    from .store.session import make_engine, redact_url
 
     settings = _settings(url)
     engine = make_engine(settings.database_url)
@@ -122,8 +125,8 @@ def db_downgrade(
     url: Optional[str] = typer.Option(None, "--url", help=_URL_HELP),
 ) -> None:
     """Migrate the schema down to REVISION."""
-    from .db.schema import downgrade
-    from .db.session import redact_url
+    from .store.schema import downgrade
+    from .store.session import redact_url
 
     settings = _settings(url)
     try:
@@ -140,8 +143,8 @@ def team_create(
     url: Optional[str] = typer.Option(None, "--url", help=_URL_HELP),
 ) -> None:
     """Create a team and its first API key; the key is printed once, on stdout."""
-    from .db import repository as repo
-    from .db.session import session_scope
+    from .store import repository as repo
+    from .store.session import session_scope
 
     settings = _settings(url)
     engine, sessions = _checked_sessions(settings)
@@ -161,8 +164,8 @@ def team_create(
 @team_app.command("list")
 def team_list(url: Optional[str] = typer.Option(None, "--url", help=_URL_HELP)) -> None:
     """List the teams (id and name)."""
-    from .db import repository as repo
-    from .db.session import session_scope
+    from .store import repository as repo
+    from .store.session import session_scope
 
     engine, sessions = _checked_sessions(_settings(url))
     try:
@@ -180,8 +183,8 @@ def key_create(
     url: Optional[str] = typer.Option(None, "--url", help=_URL_HELP),
 ) -> None:
     """Issue another API key for TEAM; the key is printed once, on stdout."""
-    from .db import repository as repo
-    from .db.session import session_scope
+    from .store import repository as repo
+    from .store.session import session_scope
 
     settings = _settings(url)
     engine, sessions = _checked_sessions(settings)
@@ -209,8 +212,8 @@ def serve(
     from sqlalchemy.exc import OperationalError
 
     from .app import create_app
-    from .db.schema import SchemaError
-    from .db.session import redact_url
+    from .store.schema import SchemaError
+    from .store.session import redact_url
 
     settings = _settings()
     try:
@@ -248,7 +251,7 @@ def worker(
     simulations scale out with more ``hifi`` workers on any number of machines; all workers
     need the same DATABASE_URL, REDIS_URL and a shared DFSM_ARTIFACT_DIR.
     """
-    from workers.config import QUEUES
+    from service.store.worker_settings import QUEUES
 
     settings = _settings()
     if not settings.redis_url:
@@ -269,7 +272,7 @@ def worker(
             "-n", hostname or f"dfsm-{'-'.join(names)}@%h"]
     if concurrency is not None:
         argv += ["-c", str(concurrency)]
-    from .db.session import redact_url
+    from .store.session import redact_url
 
     err.print(f"worker on queues {', '.join(names)}, database {redact_url(settings.database_url)}", highlight=False)
     celery_app.worker_main(argv=argv)
@@ -279,8 +282,8 @@ def _embedded_sessions(settings):
     """Sessions on the run database; an embedded SQLite file without schema is migrated first."""
     from sqlalchemy.exc import OperationalError
 
-    from .db.schema import SchemaError, check_schema, schema_status, upgrade
-    from .db.session import make_engine, make_session_factory, redact_url
+    from .store.schema import SchemaError, check_schema, schema_status, upgrade
+    from .store.session import make_engine, make_session_factory, redact_url
 
     engine = make_engine(settings.database_url)
     try:
@@ -295,12 +298,6 @@ def _embedded_sessions(settings):
         engine.dispose()
         _fail(f"cannot reach the database {redact_url(settings.database_url)}: {exc.orig}")
     return engine, make_session_factory(engine)
-
-
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return "-" if v is None else str(v)
 
 
 def run(
@@ -326,10 +323,10 @@ def run(
 
     from dfsm_core.studies import FileAccess, load_study
 
-    from .artifacts import ArtifactStore
-    from .db import repository as repo
-    from .db.session import redact_url, session_scope
-    from . import studies_service as svc
+    from .store.artifacts import ArtifactStore
+    from .store import repository as repo
+    from .store.session import redact_url, session_scope
+    from .orchestration import studies as svc
 
     try:
         spec = load_study(study_file.resolve())
@@ -337,7 +334,7 @@ def run(
         _fail(str(exc))
     import logging
 
-    cfg_log = logging.getLogger("service.config")
+    cfg_log = logging.getLogger("service.store.settings")
     was = cfg_log.disabled
     cfg_log.disabled = True  # the API key pepper does not matter to a local run
     try:
@@ -395,7 +392,7 @@ def run(
             st = repo.get_study(s, study_id)
             status, error, prog = st.status, st.error, dict(st.progress or {})
             rows = svc.study_rows(st)
-            from .db.models import Evaluation
+            from .store.models import Evaluation
 
             cached = sum(1 for r in rows if (s.get(Evaluation, r).study_id or 0) != study_id)
     finally:
@@ -437,69 +434,6 @@ def run(
         raise typer.Exit(code=EXIT_INFEASIBLE)
 
 
-#: Exit code of ``dfsm run`` (and ``dfsm submit --wait``) when the study finished without a feasible point.
-EXIT_INFEASIBLE = 3
-
-
-def optimum_table(opt: dict, *, title: str, objectives=(), extra=(), converged: Optional[str] = None):
-    """The optimum as a rich table (``dfsm run``, ``dfsm optimum``): the point, objective and
-    constraints, feasibility, convergence (when the result says), variables at a bound, the x0
-    baseline and the relative improvement. An infeasible result is titled as such."""
-    from rich.markup import escape
-    from rich.table import Table
-
-    from dfsm_core.units import label
-
-    feasible = bool(opt.get("feasible"))
-    head = "optimum" if feasible else "best INFEASIBLE point (no feasible point found)"
-    table = Table(title=escape(f"{head} of {title}"), show_header=True)
-    table.add_column("quantity")
-    table.add_column("value", justify="right")
-    table.add_column("baseline x0", justify="right")
-    base = opt.get("baseline") or {}
-    bx = base.get("x") or {}
-    at_bounds = opt.get("at_bounds")
-    bounds = {}
-    if isinstance(at_bounds, dict):
-        bounds = at_bounds
-    elif isinstance(at_bounds, (list, tuple)):
-        bounds = {str(k): "bound" for k in at_bounds}
-    for k, v in (opt.get("x") or {}).items():
-        flag = f" (at {bounds[k]} bound)" if k in bounds and bounds[k] in ("lower", "upper") else (
-            " (at a bound)" if k in bounds else "")
-        table.add_row(escape(label(k) + flag), _fmt(v), _fmt(bx.get(k)) if bx else "-")
-    names = [f"{label(o.name)} ({o.sense})" for o in objectives] or ["objective"]
-    for n in names:
-        table.add_row(escape(f"objective {n}"), _fmt(opt.get("objective")), _fmt(base.get("objective")))
-    for k, v in (opt.get("constraints") or {}).items():
-        table.add_row(escape(f"constraint {label(k)}"), _fmt(v), _fmt((base.get("constraints") or {}).get(k)))
-    table.add_row("feasible", "yes" if feasible else "NO", ("yes" if base.get("feasible") else "no") if base else "-")
-    imp = opt.get("improvement")
-    table.add_row("improvement over x0", "-" if imp is None else f"{100 * imp:+.2f} %", "")
-    if converged is None and "converged" in opt:
-        converged = _converged_text(opt, None)
-    if converged is not None:
-        table.add_row("converged", escape(converged), "")
-    table.add_row("HF / LF evaluations", f"{opt.get('n_hf')} / {opt.get('n_lf')}", "")
-    table.add_row("iterations", str(opt.get("nit")), "")
-    for k, v in extra:
-        table.add_row(escape(k), escape(str(v)), "")
-    return table
-
-
-def _converged_text(opt: dict, spec) -> str:
-    """``yes``, or ``no - <reason>`` (a budget stop: ``no - HF budget of N reached``)."""
-    if opt.get("converged"):
-        return "yes"
-    msg = str(opt.get("message") or "")
-    if opt.get("status") == 5 and opt.get("fidelity") == "multi":
-        opt_spec = getattr(spec, "optimizer", None)
-        budget = (getattr(opt_spec, "max_hf", None) or (getattr(opt_spec, "trust_region", None) or {}).get("max_hf")
-                  if opt_spec is not None else None)
-        return f"no - HF budget of {budget if budget is not None else opt.get('n_hf')} reached"
-    reason = msg[len("not converged: "):] if msg.startswith("not converged: ") else msg
-    return f"no - {reason}" if reason else "no"
-
 
 def _print_front(study_id: int, spec, front: dict, wall: float) -> None:
     """The combined Pareto front of a ccd study."""
@@ -540,6 +474,4 @@ def register(app: typer.Typer) -> None:
     from .cli_hf import hf_app
 
     app.add_typer(hf_app, name="hf")
-    from .cli_client import register as register_client
-
     register_client(app, key_app)

@@ -27,6 +27,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from .cli_common import EXIT_INFEASIBLE, optimum_table
 from .cli_hf import _URL, _KEY, _detail
 
 __all__ = ["register"]
@@ -109,8 +110,6 @@ def _wait_study(url: str, key: str, study_id: int, interval: float) -> dict:
 
 
 def _show_optimum(url: str, key: str, study_id: int, as_json: bool) -> dict:
-    from .cli_admin import optimum_table
-
     opt = _json(url, key, "GET", f"/v1/studies/{study_id}/optimum")
     if as_json:
         print(json.dumps(opt))
@@ -129,8 +128,6 @@ def _show_optimum(url: str, key: str, study_id: int, as_json: bool) -> dict:
 
 def _finish_exit(opt: dict) -> None:
     if not opt.get("feasible"):
-        from .cli_admin import EXIT_INFEASIBLE
-
         err.print(f"study {opt['study_id']}: no feasible point found; the point shown is the least infeasible",
                   highlight=False)
         raise typer.Exit(code=EXIT_INFEASIBLE)

@@ -11,6 +11,8 @@ from typing import List, Optional
 import typer
 from rich.table import Table
 
+from .cli_common import _controller_factory, _fail, _load_spec, err, out
+
 
 def register(app: typer.Typer) -> None:
     app.command("compare", context_settings={"ignore_unknown_options": True, "allow_interspersed_args": True})(compare)
@@ -51,7 +53,6 @@ def compare(
     from dfsm_core import DFSMError
     from dfsm_core.baselines.compare import MODELS, TABLE_COLUMNS, compare_models, json_ready, plot_comparison, table_rows
     from dfsm_core.io import read_run
-    from service.cli import _controller_factory, _fail, _load_spec, err, out
 
     try:
         train_p, valid_p = _split(paths)

@@ -2,7 +2,7 @@
 
 The app keeps its singletons on ``app.state`` (set by :func:`service.app.create_app`):
 ``settings``, ``db`` (:class:`Database`: engine and session factory) and ``artifacts``
-(:class:`~service.artifacts.ArtifactStore`). Route handlers commit explicitly; the session
+(:class:`~service.store.artifacts.ArtifactStore`). Route handlers commit explicitly; the session
 dependency rolls back whatever was not committed and closes the session.
 """
 from __future__ import annotations
@@ -15,11 +15,11 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from .artifacts import ArtifactStore
-from .auth import UNAUTHORIZED_DETAIL
-from .config import Settings
-from .db import repository as repo
-from .db.models import Team
+from .store.artifacts import ArtifactStore
+from .store.auth import UNAUTHORIZED_DETAIL
+from .store.settings import Settings
+from .store import repository as repo
+from .store.models import Team
 from .schemas.common import INT32_MAX
 
 __all__ = [
@@ -92,7 +92,7 @@ def current_team(
     settings: Annotated[Settings, Depends(get_settings_dep)],
     request: Request,
 ) -> Team:
-    """The team of the request's API key; 401 with :data:`~service.auth.UNAUTHORIZED_DETAIL`
+    """The team of the request's API key; 401 with :data:`~service.store.auth.UNAUTHORIZED_DETAIL`
     when the header is missing, not ``Bearer``, or the key is unknown or revoked.
 
     Without the header, a GET/HEAD request may carry the dashboard's signed session cookie

@@ -1,7 +1,7 @@
 """HF requests: what an ``external`` study asks an HPC user to run, and taking the answer in.
 
 A study whose HF backend is ``external`` publishes one HF request per design point it needs
-(the control loop does it: :mod:`workers.runner`, *HF requests*) and waits in ``awaiting_hf``.
+(the control loop does it: :mod:`service.orchestration.runner`, *HF requests*) and waits in ``awaiting_hf``.
 A request has a bundle (``.zip``: ``manifest.json``, ``README.txt``, the tuned ``DISCON.IN``
 of the design point and its rotor table, per case the wind and wave inputs or a case deck;
 see :mod:`dfsm_core.hf.external`) and, once answered, the accepted files.
@@ -13,10 +13,10 @@ every expected channel, complete and finite, covering the case, mean wind of the
 scored with the study's own per-case metrics
 (:meth:`~dfsm_core.optimize.evaluators.ControllerEvaluator.score_run`). Then, in one
 transaction: the request goes ``pending`` -> ``uploaded`` (a conditional update: a second
-upload of an answered request is a :class:`~service.db.repository.Conflict`, 409, and stores
+upload of an answered request is a :class:`~service.store.repository.Conflict`, 409, and stores
 nothing), the files and their time series become artifacts, the evaluation rows are written
 ``done`` with their metrics. After the commit the caller advances the studies whose rows are
-now all finished (:func:`workers.runner.studies_ready`).
+now all finished (:func:`service.orchestration.runner.studies_ready`).
 
 What an uploaded result means: it is taken as the OpenFAST run of the request's design
 point (the bundle's DISCON.IN) at that load case. The service checks what a file can show
@@ -31,9 +31,9 @@ from typing import Any, Iterable, Mapping, Optional
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from .artifacts import ArtifactStore
-from .db import repository as repo
-from .db.models import EvalState, Evaluation, HFRequest, HFRequestStatus, Study
+from .store.artifacts import ArtifactStore
+from .store import repository as repo
+from .store.models import EvalState, Evaluation, HFRequest, HFRequestStatus, Study
 from .schemas.hf_requests import HFRequestCasePublic, HFRequestPublic, HFRequestUploadPublic
 from .uploads import ParsedUpload, UploadError
 
@@ -51,7 +51,7 @@ def plans():
     """The plan cache of this process (the studies' evaluators, for scoring uploads)."""
     global _PLANS
     if _PLANS is None:
-        from workers.plans import PlanCache
+        from service.orchestration.plans import PlanCache
 
         _PLANS = PlanCache(size=4)
     return _PLANS
@@ -62,7 +62,7 @@ def manifest_of(req: HFRequest, store: Optional[ArtifactStore] = None) -> dict:
 
     Raises
     ------
-    service.db.repository.NotFound
+    service.store.repository.NotFound
         Neither is there ("HF request bundle not found").
     """
     if req.manifest:
@@ -109,9 +109,9 @@ def check_pending(session: Session, team_id: int, request_id: int) -> HFRequest:
 
     Raises
     ------
-    service.db.repository.NotFound
+    service.store.repository.NotFound
         Missing or another team's ("HF request not found").
-    service.db.repository.Conflict
+    service.store.repository.Conflict
         Already answered (the message says so; nothing is changed).
     """
     req = repo.get_hf_request(session, request_id, team_id=team_id)
@@ -133,9 +133,9 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
 
     Raises
     ------
-    service.db.repository.NotFound
+    service.store.repository.NotFound
         Missing or another team's request ("HF request not found").
-    service.db.repository.Conflict
+    service.store.repository.Conflict
         The request is already answered (nothing stored).
     UploadError
         The form, or any file: misnamed, a file per case missing, unreadable or truncated,
@@ -144,8 +144,8 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
     """
     from dfsm_core.hf.external import UploadError as BadFiles
     from dfsm_core.hf.external import accept_upload
-    from workers.runner import studies_ready
-    from workers.series_store import store_series
+    from service.orchestration.runner import studies_ready
+    from service.store.series import store_series
 
     req = check_pending(session, team_id, request_id)
     files = parsed.check_parts(FILE_FIELD)
@@ -221,7 +221,7 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
 def _content_used_elsewhere(session: Session, team_id: int, pairs) -> list[str]:
     """Files whose exact content already answers an HF evaluation of another design point (or
     of another case) of the team: one OpenFAST run cannot be the run of two design points."""
-    from .artifacts import ArtifactStore as _AS
+    from .store.artifacts import ArtifactStore as _AS
 
     names = {}
     for row, staged in pairs:

@@ -27,7 +27,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from .db.models import IdempotencyKey
+from .store.models import IdempotencyKey
 
 __all__ = ["HEADER", "REPLAYED_HEADER", "IdempotencyKeyHeader", "check_key", "request_hash", "lookup", "remember",
            "KeyReused"]

@@ -159,7 +159,7 @@ def install_problem_handlers(app: FastAPI) -> None:
     """Problem-details handlers for HTTP errors, request validation and the service's errors."""
     from sqlalchemy.exc import DataError, OperationalError
 
-    from .db import repository as repo
+    from .store import repository as repo
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):

@@ -2,20 +2,20 @@
 
 Modules
 -------
-- :mod:`workers.runner`: the control loop (:func:`~workers.runner.advance`), the ``lofi`` and
+- :mod:`service.orchestration.runner`: the control loop (:func:`~service.orchestration.runner.advance`), the ``lofi`` and
   ``hifi`` work, the sweeper. Plain functions over ids and the database; Celery and the
   embedded executor are two shells around them.
-- :mod:`workers.drivers`: resumable ask/tell drivers with JSON state (the multi-fidelity trust
+- :mod:`service.orchestration.drivers`: resumable ask/tell drivers with JSON state (the multi-fidelity trust
   region; ``run_single`` by deterministic replay for LF-only and HF-only studies).
-- :mod:`workers.plans`: a study as the loop sees it (problem, driver, LF batches, HF rows of
+- :mod:`service.orchestration.plans`: a study as the loop sees it (problem, driver, LF batches, HF rows of
   one point at one load case, aggregation), cached per process.
-- :mod:`workers.study_specs`: stored specs <-> :mod:`dfsm_core.studies`.
+- :mod:`service.orchestration.study_specs`: stored specs <-> :mod:`dfsm_core.studies`.
 - :mod:`workers.dispatch`: how work is sent (:class:`~workers.dispatch.Dispatcher`; Celery).
 - :mod:`workers.executor`: the embedded default (no Redis): the same tasks in-process.
 - :mod:`workers.celery_app`, :mod:`workers.tasks`: the Celery app (queues ``control``,
   ``lofi``, ``hifi``) and its thin tasks.
-- :mod:`workers.series_store`: HF time series as content-addressed artifacts.
-- :mod:`workers.config`: time limits, heartbeats, stale times, sweep period.
+- :mod:`service.store.series`: HF time series as content-addressed artifacts.
+- :mod:`service.store.worker_settings`: time limits, heartbeats, stale times, sweep period.
 
 Data flow of one study
 ----------------------

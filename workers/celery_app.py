@@ -19,7 +19,7 @@ Reliability settings (Celery user guide, "Tasks" and "Using Redis"):
   or Redis would hand a still-running simulation to a second worker;
 - hard/soft time limits per queue (``DFSM_HF_TIME_LIMIT_S``, ``DFSM_LF_TIME_LIMIT_S``; the
   prefork pool enforces them, ``--pool=solo`` does not);
-- the sweeper (:func:`workers.runner.sweep`) runs in a timer thread of every worker that
+- the sweeper (:func:`service.orchestration.runner.sweep`) runs in a timer thread of every worker that
   consumes ``control`` (every ``DFSM_SWEEP_INTERVAL_S``), and as the beat task ``dfsm.sweep``
   for deployments that run ``celery beat`` instead. Sweeping twice is harmless.
 
@@ -29,15 +29,23 @@ for the chord of an HF fan-out (the header tasks' results count the chord down).
 from __future__ import annotations
 
 import logging
+import os
+import shutil
+import subprocess
+import sys
 import threading
 
 from celery import Celery
 from celery.signals import celeryd_after_setup, worker_process_init, worker_ready, worker_shutdown
 from kombu import Queue
 
-from service.config import get_settings
+from dfsm_core.hf.openfast_runner import _VERSION
+from service.orchestration.model_fits import sweep_models
+from service.orchestration.runner import sweep
+from service.store.settings import get_settings
+from service.store.worker_settings import CONTROL, HIFI, LOFI, QUEUES, get_worker_settings
 
-from .config import CONTROL, HIFI, LOFI, QUEUES, get_worker_settings
+from . import tasks
 
 __all__ = ["app", "make_celery"]
 
@@ -108,15 +116,10 @@ def _start_sweeper(sender=None, **kwargs) -> None:
     stop = threading.Event()
 
     def loop() -> None:
-        from .tasks import context
-
         while not stop.wait(interval):
             try:
-                from .model_fits import sweep_models
-                from .runner import sweep
-
-                sweep(context())
-                sweep_models(context())
+                sweep(tasks.context())
+                sweep_models(tasks.context())
             except Exception:  # noqa: BLE001 - the next round retries
                 logger.exception("sweeper round failed")
 
@@ -136,8 +139,6 @@ def _stop_sweeper(**kwargs) -> None:
 @worker_process_init.connect
 def _fresh_connections(**kwargs) -> None:
     # a forked pool child must not share the parent's database connections
-    from . import tasks
-
     tasks.reset_context()
 
 
@@ -153,12 +154,6 @@ def check_openfast(executable: str | None = None) -> str | None:
     worker only logs that ``openfast``-backend studies will fail (it may serve ``reference``
     studies alone).
     """
-    import os
-    import shutil
-    import subprocess
-
-    from dfsm_core.hf.openfast_runner import _VERSION
-
     exe = executable or os.environ.get("DFSM_OPENFAST") or None
     configured = exe is not None
     if exe is None:
@@ -198,7 +193,5 @@ def _check_openfast_at_start(sender=None, instance=None, **kwargs) -> None:
         check_openfast()
     except RuntimeError as exc:
         logger.critical("worker start refused: %s", exc)
-        import sys
-
         print(f"dfsm worker: {exc}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None

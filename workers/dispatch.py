@@ -1,6 +1,6 @@
-"""How the control loop sends work: the :class:`Dispatcher` protocol and its Celery implementation.
+"""The Celery :class:`~service.orchestration.dispatch.Dispatcher`: messages by task name.
 
-The control loop (:mod:`workers.runner`) never talks to a queue directly. It collects what a
+The control loop (:mod:`service.orchestration.runner`) never talks to a queue directly. It collects what a
 step needs sent and hands it to a dispatcher *after* the database commit:
 
 =======================================  =================================================
@@ -12,7 +12,7 @@ step needs sent and hands it to a dispatcher *after* the database commit:
 ``hifi(evaluation_id, study_id)``        one HF task alone (re-sent work); it advances the
                                          studies waiting on the row itself
 ``fit_model(model_id)``                  the fit of a DFSM model asked for over the API
-                                         (queue ``lofi``; :mod:`workers.model_fits`); not
+                                         (queue ``lofi``; :mod:`service.orchestration.model_fits`); not
                                          part of the control loop, so not in the protocol
 =======================================  =================================================
 
@@ -30,26 +30,13 @@ hangs it). :class:`workers.executor.InProcessExecutor` runs the same functions i
 from __future__ import annotations
 
 import logging
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Sequence
 
-from .config import CONTROL, HIFI, LOFI
+from service.store.worker_settings import CONTROL, HIFI, LOFI, get_worker_settings
 
-__all__ = ["Dispatcher", "CeleryDispatcher", "RecordingDispatcher", "send_once", "taken", "marker_key"]
+__all__ = ["CeleryDispatcher", "taken", "marker_key"]
 
 logger = logging.getLogger(__name__)
-
-
-@runtime_checkable
-class Dispatcher(Protocol):
-    """Sends the work of the control loop (see the module docstring)."""
-
-    def advance(self, study_id: int, redispatch: bool = False) -> None: ...
-
-    def lofi(self, study_id: int, request_id: int) -> None: ...
-
-    def hifi_fanout(self, study_id: int, evaluation_ids: Sequence[int]) -> None: ...
-
-    def hifi(self, evaluation_id: int, study_id: int) -> None: ...
 
 
 class CeleryDispatcher:
@@ -57,16 +44,12 @@ class CeleryDispatcher:
 
     Parameters
     ----------
-    app : celery.Celery, optional
-        The app whose broker receives the messages (default :data:`workers.celery_app.app`);
+    app : celery.Celery
+        The app whose broker receives the messages (:func:`workers.celery_app.make_celery`);
         the task functions need not be imported where messages are sent (the API).
     """
 
-    def __init__(self, app=None):
-        if app is None:
-            from .celery_app import app as default_app
-
-            app = default_app
+    def __init__(self, app):
         self.app = app
 
     def _sig(self, name: str, args: tuple, queue: str, immutable: bool = True):
@@ -94,7 +77,7 @@ class CeleryDispatcher:
         self.app.send_task("dfsm.hifi", args=(int(evaluation_id), int(study_id), False), queue=HIFI)
 
     def fit_model(self, model_id: int) -> None:
-        """The fit job of a DFSM model (``POST /v1/models``; :mod:`workers.model_fits`)."""
+        """The fit job of a DFSM model (``POST /v1/models``; :mod:`service.orchestration.model_fits`)."""
         self.app.send_task("dfsm.fit_model", args=(int(model_id),), queue=LOFI)
 
     def _redis(self):
@@ -112,8 +95,6 @@ class CeleryDispatcher:
         """Send ``name(*args)`` unless a copy sent this way is still queued; True if sent."""
         r = self._redis()
         if r is not None:
-            from .config import get_worker_settings
-
             ttl = max(60, int(get_worker_settings().visibility_timeout_s or 3600))
             try:
                 if not r.set(marker_key(name, *args), b"1", nx=True, ex=ttl):
@@ -127,8 +108,6 @@ class CeleryDispatcher:
 
 def marker_key(name: str, *args) -> str:
     """The Redis key that says "``name(*args)`` sent by ``send_once`` is still queued"."""
-    from .config import get_worker_settings
-
     prefix = get_worker_settings().redis_key_prefix or ""
     return f"{prefix}dfsm:queued:{name}:" + ":".join(str(int(a)) if isinstance(a, (bool, int)) else str(a)
                                                     for a in args)
@@ -151,40 +130,3 @@ def taken(app, name: str, *args) -> None:
 
 
 _MARKER_CLIENTS: dict = {}
-
-
-def send_once(dispatcher, name: str, *args) -> None:
-    """``dispatcher.send_once`` where it has one, else the plain call."""
-    fn = getattr(dispatcher, "send_once", None)
-    if fn is not None:
-        fn(name, *args)
-    else:
-        getattr(dispatcher, name)(*args)
-
-
-class RecordingDispatcher:
-    """Collects the calls instead of sending them (tests, and the runner's after-commit buffer)."""
-
-    def __init__(self) -> None:
-        self.calls: list[tuple] = []
-
-    def advance(self, study_id: int, redispatch: bool = False) -> None:
-        self.calls.append(("advance", int(study_id), bool(redispatch)))
-
-    def lofi(self, study_id: int, request_id: int) -> None:
-        self.calls.append(("lofi", int(study_id), int(request_id)))
-
-    def hifi_fanout(self, study_id: int, evaluation_ids: Sequence[int]) -> None:
-        self.calls.append(("hifi_fanout", int(study_id), tuple(int(e) for e in evaluation_ids)))
-
-    def hifi(self, evaluation_id: int, study_id: int) -> None:
-        self.calls.append(("hifi", int(evaluation_id), int(study_id)))
-
-    def fit_model(self, model_id: int) -> None:
-        self.calls.append(("fit_model", int(model_id)))
-
-    def replay(self, target: Dispatcher) -> None:
-        """Send every collected call to ``target`` in order, then forget them."""
-        calls, self.calls = self.calls, []
-        for name, *args in calls:
-            getattr(target, name)(*args)

@@ -1,4 +1,4 @@
-"""The embedded default: the tasks of :mod:`workers.runner` run in-process, without Redis.
+"""The embedded default: the tasks of :mod:`service.orchestration.runner` run in-process, without Redis.
 
 :class:`InProcessExecutor` is a :class:`~workers.dispatch.Dispatcher` backed by one FIFO
 queue and one thread (or the caller's thread): ``dfsm run`` drains it in the foreground,
@@ -24,12 +24,12 @@ from typing import Any, Callable, Optional, Sequence
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from service.db.models import Study, StudyStatus
-from service.db.session import session_scope
+from service.store.models import Study, StudyStatus
+from service.store.session import session_scope
 
-from .config import WorkerSettings, get_worker_settings
-from .plans import PlanCache
-from .runner import Context, advance, run_hifi, run_lofi, sweep
+from service.store.worker_settings import WorkerSettings, get_worker_settings
+from service.orchestration.plan_cache import PlanCache
+from service.orchestration.runner import Context, advance, run_hifi, run_lofi, sweep
 
 __all__ = ["InProcessExecutor"]
 
@@ -43,7 +43,7 @@ class InProcessExecutor:
     ----------
     sessions : sessionmaker
         Sessions on the service database.
-    artifacts : service.artifacts.ArtifactStore
+    artifacts : service.store.artifacts.ArtifactStore
         Where HF time series and fitted models go.
     config : WorkerSettings, optional
         Heartbeat, stale and sweep settings (default: from the environment).
@@ -85,8 +85,8 @@ class InProcessExecutor:
         self._put(f"hifi({evaluation_id})", lambda: run_hifi(self.ctx, evaluation_id, study_id, False))
 
     def fit_model(self, model_id: int) -> None:
-        """The fit job of a DFSM model (``POST /v1/models``; :mod:`workers.model_fits`)."""
-        from .model_fits import run_model_fit
+        """The fit job of a DFSM model (``POST /v1/models``; :mod:`service.orchestration.model_fits`)."""
+        from service.orchestration.model_fits import run_model_fit
 
         self._put(f"fit_model({model_id})", lambda: run_model_fit(self.ctx, model_id))
 
@@ -164,7 +164,7 @@ class InProcessExecutor:
 
     def _recover_models(self) -> None:
         """Sweep the model fits once and send every fit left queued (start-up of a process)."""
-        from .model_fits import queued_models, sweep_models
+        from service.orchestration.model_fits import queued_models, sweep_models
 
         try:
             swept = sweep_models(self.ctx)  # sends what it requeues or kicks
@@ -222,6 +222,6 @@ class InProcessExecutor:
 
 
 def _sweep_models(ctx: Context) -> dict:
-    from .model_fits import sweep_models
+    from service.orchestration.model_fits import sweep_models
 
     return sweep_models(ctx)

@@ -1,14 +1,14 @@
-"""Celery tasks: thin shells that call :mod:`workers.runner` with ids.
+"""Celery tasks: thin shells that call :mod:`service.orchestration.runner` with ids.
 
 =====================  ========  ===========================================================
 task                   queue     body
 =====================  ========  ===========================================================
-``dfsm.advance``       control   :func:`workers.runner.advance` (one control step)
-``dfsm.lofi``          lofi      :func:`workers.runner.run_lofi` (subproblem, LF points, fit)
-``dfsm.hifi``          hifi      :func:`workers.runner.run_hifi` (one point at one load case)
+``dfsm.advance``       control   :func:`service.orchestration.runner.advance` (one control step)
+``dfsm.lofi``          lofi      :func:`service.orchestration.runner.run_lofi` (subproblem, LF points, fit)
+``dfsm.hifi``          hifi      :func:`service.orchestration.runner.run_hifi` (one point at one load case)
 ``dfsm.hf_chord_error``  control  error callback of an HF fan-out: advances the study
-``dfsm.sweep``         control   :func:`workers.runner.sweep` (also a timer in each worker)
-``dfsm.fit_model``     lofi      :func:`workers.model_fits.run_model_fit` (a DFSM model asked
+``dfsm.sweep``         control   :func:`service.orchestration.runner.sweep` (also a timer in each worker)
+``dfsm.fit_model``     lofi      :func:`service.orchestration.model_fits.run_model_fit` (a DFSM model asked
                                  for over the API, fitted on the team's datasets)
 =====================  ========  ===========================================================
 
@@ -23,8 +23,16 @@ import os
 import threading
 from typing import Any, Optional
 
-from .celery_app import app
-from .config import get_worker_settings
+from celery import current_app, shared_task
+
+from service.orchestration.model_fits import run_model_fit, sweep_models
+from service.orchestration.runner import Context, advance, on_chord_error, run_hifi, run_lofi, sweep
+from service.store.artifacts import ArtifactStore
+from service.store.session import make_engine, make_session_factory
+from service.store.settings import get_settings
+from service.store.worker_settings import get_worker_settings
+
+from .dispatch import CeleryDispatcher, taken
 
 __all__ = ["advance_task", "lofi_task", "hifi_task", "hf_chord_error", "sweep_task", "context", "reset_context"]
 
@@ -35,25 +43,18 @@ _ctx: dict[str, Any] = {}
 
 
 def context():
-    """The :class:`~workers.runner.Context` of this process (created on first use)."""
+    """The :class:`~service.orchestration.runner.Context` of this process (created on first use)."""
     pid = os.getpid()
     with _lock:
         ctx = _ctx.get("ctx")
         if ctx is not None and _ctx.get("pid") == pid:
             return ctx
-        from service.artifacts import ArtifactStore
-        from service.config import get_settings
-        from service.db.session import make_engine, make_session_factory
-
-        from .dispatch import CeleryDispatcher
-        from .runner import Context
-
         settings = get_settings()
         old = _ctx.get("engine")
         if old is not None:
             old.dispose(close=False)  # inherited over fork: leave the parent's connections alone
         engine = make_engine(settings.database_url)
-        ctx = Context(sessions=make_session_factory(engine), dispatcher=CeleryDispatcher(app),
+        ctx = Context(sessions=make_session_factory(engine), dispatcher=CeleryDispatcher(current_app._get_current_object()),
                       config=get_worker_settings(), artifacts=ArtifactStore(settings.artifact_dir).ensure())
         _ctx.update(ctx=ctx, pid=pid, engine=engine)
         return ctx
@@ -76,54 +77,39 @@ _HF = {"time_limit": _W.hf_time_limit_s, "soft_time_limit": _W.hf_soft_limit_s}
 _LOFI = _HF if _W.hf_time_limit_s >= _W.lf_time_limit_s else _LF
 
 
-@app.task(name="dfsm.advance", acks_late=True, ignore_result=True, **_LF)
+@shared_task(name="dfsm.advance", acks_late=True, ignore_result=True, **_LF)
 def advance_task(study_id: int, redispatch: bool = False) -> str:
-    from .dispatch import taken
-    from .runner import advance
-
-    taken(app, "advance", int(study_id), bool(redispatch))
+    taken(current_app, "advance", int(study_id), bool(redispatch))
     return advance(context(), int(study_id), bool(redispatch))
 
 
-@app.task(name="dfsm.lofi", acks_late=True, ignore_result=True, **_LOFI)
+@shared_task(name="dfsm.lofi", acks_late=True, ignore_result=True, **_LOFI)
 def lofi_task(study_id: int, seq: int) -> str:
-    from .runner import run_lofi
-
     return run_lofi(context(), int(study_id), int(seq))
 
 
-@app.task(name="dfsm.hifi", acks_late=True, ignore_result=False, **_HF)
+@shared_task(name="dfsm.hifi", acks_late=True, ignore_result=False, **_HF)
 def hifi_task(evaluation_id: int, study_id: int, in_chord: bool = False) -> str:
-    from .dispatch import taken
-    from .runner import run_hifi
-
     if not in_chord:
-        taken(app, "hifi", int(evaluation_id), int(study_id))
+        taken(current_app, "hifi", int(evaluation_id), int(study_id))
     return run_hifi(context(), int(evaluation_id), int(study_id), bool(in_chord))
 
 
-@app.task(name="dfsm.hf_chord_error", ignore_result=True)
+@shared_task(name="dfsm.hf_chord_error", ignore_result=True)
 def hf_chord_error(request: Any, exc: Any, traceback: Any, study_id: int) -> None:
     """Error callback of an HF chord (called by Celery as ``errback(request, exc, traceback)``)."""
-    from .runner import on_chord_error
-
     on_chord_error(context(), int(study_id), exc)
 
 
-@app.task(name="dfsm.sweep", ignore_result=True, **_LF)
+@shared_task(name="dfsm.sweep", ignore_result=True, **_LF)
 def sweep_task() -> Optional[dict]:
-    from .model_fits import sweep_models
-    from .runner import sweep
-
     report = sweep(context())
     sweep_models(context())
     return report
 
 
-@app.task(name="dfsm.fit_model", acks_late=True, ignore_result=True, **_LF)
+@shared_task(name="dfsm.fit_model", acks_late=True, ignore_result=True, **_LF)
 def fit_model_task(model_id: int) -> str:
-    from .model_fits import run_model_fit
-
     return run_model_fit(context(), int(model_id))
 
 

@@ -5,7 +5,7 @@ Self-contained on purpose (plain SQLAlchemy types, no import of the service's mo
 that this revision keeps producing the same schema whatever the models become later. The
 types are those the service's column types compile to: ``Real`` is DOUBLE PRECISION,
 ``JSONValue`` is JSONB on PostgreSQL and JSON on SQLite, ``UTCDateTime`` is TIMESTAMP WITH
-TIME ZONE (see ``service/db/types.py``).
+TIME ZONE (see ``service/store/types.py``).
 
 Revision ID: 0001
 Revises:

@@ -1,6 +1,6 @@
 """Resumable ask/tell drivers of the three study fidelities, with JSON state.
 
-The control loop (:mod:`workers.runner`) drives every study the same way: rebuild the driver
+The control loop (:mod:`service.orchestration.runner`) drives every study the same way: rebuild the driver
 from its persisted state, ``tell`` it the reply to the pending request, ``ask`` the next
 request, persist the state. A request is a :class:`~dfsm_core.optimize.trust_region.Request`
 of kind ``"lf"`` / ``"hf"`` (evaluate points), ``"lf_subproblem"`` (solve a trust-region

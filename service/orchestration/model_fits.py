@@ -4,7 +4,7 @@
 of the in-process executor's ``fit_model`` (the embedded default); it takes the model id and
 re-reads everything from the database:
 
-1. claim: ``queued`` -> ``running`` (:func:`service.db.repository.claim_model`, one
+1. claim: ``queued`` -> ``running`` (:func:`service.store.repository.claim_model`, one
    conditional UPDATE); a redelivered message for a model that is running, done or failed
    does nothing;
 2. read the training files of the model's spec from the artifact store with
@@ -34,9 +34,9 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 
-from service.db import repository as repo
-from service.db.models import DFSMModel, ModelStatus
-from service.db.session import session_scope
+from service.store import repository as repo
+from service.store.models import DFSMModel, ModelStatus
+from service.store.session import session_scope
 
 __all__ = ["run_model_fit", "sweep_models", "store_model_file", "MODEL_KIND", "MODEL_EXT"]
 
@@ -48,7 +48,7 @@ MODEL_KIND, MODEL_EXT = "models", ".dfsm.npz"
 
 def store_model_file(store: Any, model: Any) -> str:
     """Save ``model`` into staging and store it content-addressed; its relative artifact path."""
-    from service.artifacts import ArtifactStore
+    from service.store.artifacts import ArtifactStore
 
     store = store.ensure()
     with tempfile.TemporaryDirectory(dir=store.root / store.STAGING) as tmp:
@@ -83,7 +83,7 @@ def _read_training(ctx: Any, files: list) -> list:
 
 def _fit(ctx: Any, model_id: int, spec: dict) -> dict:
     from dfsm_core.identify import fit_dfsm
-    from service.models_service import parse_fit_spec
+    from service.orchestration.models import parse_fit_spec
 
     files = list(spec.get("files") or [])
     if not files:

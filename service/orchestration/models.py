@@ -2,7 +2,7 @@
 
 Functions take a session and never commit; the caller commits, and only then sends the fit
 job with :func:`send_fit` (a message must never name a row that is not committed). The job
-itself is :func:`workers.model_fits.run_model_fit` (a ``lofi`` Celery task, or the
+itself is :func:`service.orchestration.model_fits.run_model_fit` (a ``lofi`` Celery task, or the
 in-process executor's equivalent).
 
 Model lifecycle: ``queued`` -> ``running`` (claimed by one worker, heart-beating) -> ``done``
@@ -28,8 +28,8 @@ from sqlalchemy.orm import Session
 
 from dfsm_core.study_spec import parse_fit_options
 
-from .db import repository as repo
-from .db.models import DFSMModel, ModelStatus
+from ..store import repository as repo
+from ..store.models import DFSMModel, ModelStatus
 
 __all__ = ["parse_fit_spec", "normalize_fit", "submit_model", "send_fit", "public_fields", "summary_of",
            "model_file", "FIT_FIELD_PREFIX"]
@@ -77,7 +77,7 @@ def submit_model(session: Session, team_id: int, dataset_ids: Sequence[int], *, 
     ValueError
         No dataset, a dataset listed twice, a dataset without files, or a bad fit spec
         (the message starts with the field's path: ``dataset_ids[1]: ...``, ``fit.margin: ...``).
-    service.db.repository.NotFound
+    service.store.repository.NotFound
         A dataset id that is missing or another team's: ``Dataset not found (dataset_ids[1]: 42)``.
     """
     ids = [int(i) for i in dataset_ids]
@@ -160,9 +160,9 @@ def model_file(session: Session, team_id: int, model_id: int) -> DFSMModel:
 
     Raises
     ------
-    service.db.repository.NotFound
+    service.store.repository.NotFound
         Missing, or another team's ("Model not found").
-    service.db.repository.Conflict
+    service.store.repository.Conflict
         The model is not done (the message says its status, and for a failed one why).
     """
     row = repo.get_model(session, model_id, team_id=team_id)

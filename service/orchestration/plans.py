@@ -31,8 +31,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -47,8 +45,7 @@ from dfsm_core.optimize import (
 
 from .drivers import Driver, make_driver
 
-__all__ = ["HFRow", "CaseOutcome", "Plan", "GenericPlan", "ControllerPlan", "PlanCache", "build_plan",
-           "spec_digest", "PlanBuildError"]
+__all__ = ["HFRow", "CaseOutcome", "Plan", "GenericPlan", "ControllerPlan", "spec_digest", "PlanBuildError"]
 
 logger = logging.getLogger(__name__)
 
@@ -64,7 +61,7 @@ def spec_digest(spec: Mapping[str, Any]) -> str:
 
 @dataclass(frozen=True)
 class HFRow:
-    """What identifies one HF evaluation row (see :func:`service.db.repository.get_or_create_evaluation`)."""
+    """What identifies one HF evaluation row (see :func:`service.store.repository.get_or_create_evaluation`)."""
 
     content_key: str
     design_point: dict
@@ -271,55 +268,3 @@ class ControllerPlan(Plan):
 
 
 # ----------------------------------------------------------------------------- building
-Builder = Callable[[Mapping[str, Any], Optional[str]], Plan]
-
-
-def build_plan(spec: Mapping[str, Any], model_path: Optional[str] = None) -> Plan:
-    """The plan of a stored study spec, through :mod:`dfsm_core.studies`.
-
-    ``model_path`` is the study's fitted DFSM (see :func:`workers.study_specs.plan_from_spec`).
-
-    Raises
-    ------
-    PlanBuildError
-        The spec does not make a study (its message names the field).
-    """
-    from . import study_specs
-
-    return study_specs.plan_from_spec(spec, model_path)
-
-
-class PlanCache:
-    """Plans by spec content, built once per process (LRU of ``size`` plans, thread-safe)."""
-
-    def __init__(self, builder: Builder | None = None, size: int = 8) -> None:
-        self.builder = builder or build_plan
-        self.size = size
-        self._plans: "OrderedDict[str, Plan]" = OrderedDict()
-        self._lock = threading.Lock()
-        self._building: dict[str, threading.Lock] = {}
-
-    def get(self, spec: Mapping[str, Any], model_path: Optional[str] = None) -> Plan:
-        key = spec_digest(spec) + "|" + (str(model_path) if model_path else "")
-        with self._lock:
-            plan = self._plans.get(key)
-            if plan is not None:
-                self._plans.move_to_end(key)
-                return plan
-            lock = self._building.setdefault(key, threading.Lock())
-        with lock:  # one build per spec even when threads ask at once
-            with self._lock:
-                plan = self._plans.get(key)
-            if plan is None:
-                plan = self.builder(spec, model_path)
-                with self._lock:
-                    self._plans[key] = plan
-                    while len(self._plans) > self.size:
-                        self._plans.popitem(last=False)
-            with self._lock:
-                self._building.pop(key, None)
-        return plan
-
-    def clear(self) -> None:
-        with self._lock:
-            self._plans.clear()

@@ -22,7 +22,7 @@ One control step (:func:`advance`)
 1. claim: ``queued``/``awaiting_hf`` -> ``running`` (one conditional UPDATE; a second
    delivery of the same message finds the study held and returns);
 2. rebuild the driver from ``studies.optimizer_state`` (the *envelope*: phase, driver state,
-   pending request, LF reply) and the plan from the spec (:mod:`workers.plans`);
+   pending request, LF reply) and the plan from the spec (:mod:`service.orchestration.plans`);
 3. feed the reply of the pending request: the LF reply stored by the ``lofi`` task, or the
    HF rows (``evaluations`` by content key; a point's rows aggregated over its load cases);
 4. ``ask`` the next request; HF rows are created with get-or-create by content key, so a
@@ -78,16 +78,17 @@ from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db import repository as repo
+from service.store import repository as repo
 from dfsm_core.cancel import Cancelled, PollingCheck, cancel_scope
-from service.db.models import EvalFidelity, EvalState, Evaluation, HFRequest, HFRequestStatus, Study, StudyStatus, Team
-from service.db.session import session_scope
-from service.db.types import utcnow
+from service.store.models import EvalFidelity, EvalState, Evaluation, HFRequest, HFRequestStatus, Study, StudyStatus, Team
+from service.store.session import session_scope
+from service.store.types import utcnow
 
-from .config import WorkerSettings
+from ..store.worker_settings import WorkerSettings
 from .dispatch import Dispatcher, RecordingDispatcher, send_once
 from .drivers import Driver, driver_from_state
-from .plans import CaseOutcome, Plan, PlanBuildError, PlanCache
+from .plan_cache import PlanCache
+from .plans import CaseOutcome, Plan, PlanBuildError
 
 __all__ = ["Context", "advance", "run_lofi", "run_hifi", "sweep", "on_chord_error", "worker_id",
            "ENVELOPE_FORMAT", "new_envelope", "progress_of", "studies_ready", "open_hf_requests"]
@@ -145,7 +146,7 @@ class Context:
     dispatcher: Dispatcher
     config: WorkerSettings
     plans: PlanCache = field(default_factory=PlanCache)
-    artifacts: Any = None  # service.artifacts.ArtifactStore
+    artifacts: Any = None  # service.store.artifacts.ArtifactStore
     worker: str = field(default_factory=worker_id)
 
 
@@ -975,7 +976,7 @@ class _StoredRuns:
 def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
     from dfsm_core.studies import fit_dfsm_at
 
-    from .series_store import load_series
+    from ..store.series import load_series
     from .study_specs import training
 
     tr = training(snap.spec)
@@ -1009,7 +1010,7 @@ def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
 def _store_model(ctx: Context, model) -> str:
     import hashlib
 
-    from service.artifacts import ArtifactStore
+    from service.store.artifacts import ArtifactStore
 
     store = ctx.artifacts.ensure()
     with tempfile.TemporaryDirectory(dir=store.root / store.STAGING) as tmp:
@@ -1140,7 +1141,7 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
                             result = CaseOutcome.fail(public_reason(exc))
                     artifacts = None
                     if ctx.artifacts is not None and (result.series is not None or result.files):
-                        from .series_store import store_series
+                        from ..store.series import store_series
 
                         artifacts = {}
                         if result.series is not None:

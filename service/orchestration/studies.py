@@ -2,8 +2,9 @@
 
 Functions take a session and never commit; the caller commits, and only then sends the first
 control step with :func:`kick` (a message must never name a row that is not committed).
-:func:`make_dispatcher` picks how work is sent: Celery when ``REDIS_URL`` is set, else the
-in-process executor (the embedded default).
+Work is sent through the :class:`~service.orchestration.dispatch.Dispatcher` the caller
+passes (:func:`service.wiring.make_dispatcher` picks it: Celery when ``REDIS_URL`` is set,
+else the in-process executor, the embedded default).
 
 Study lifecycle: ``queued`` -> ``running``/``awaiting_hf`` (alternating) -> ``done``, or
 ``failed`` (with ``error``), or ``cancelled``. Cancelling is cooperative: the status changes at
@@ -24,12 +25,12 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session
 
 from dfsm_core.study_spec import FileAccess, SpecLimits
-from workers.study_specs import SUPPORTED_KINDS, normalize_spec
+from service.orchestration.study_specs import SUPPORTED_KINDS, normalize_spec
 
-from .db import repository as repo
-from .db.models import EvalState, Evaluation, Study, StudyStatus
+from ..store import repository as repo
+from ..store.models import EvalState, Evaluation, Study, StudyStatus
 
-__all__ = ["submit_study", "cancel_study", "resume_study", "study_rows", "kick", "make_dispatcher",
+__all__ = ["submit_study", "cancel_study", "resume_study", "study_rows", "kick",
            "NoOptimum", "get_optimum", "public_status", "delete_study"]
 
 logger = logging.getLogger(__name__)
@@ -114,7 +115,7 @@ def cancel_study(session: Session, team_id: int, study_id: int) -> Study:
 
     Raises
     ------
-    service.db.repository.NotFound
+    service.store.repository.NotFound
         Missing or another team's ("Study not found").
     """
     return repo.request_cancel(session, team_id, study_id)
@@ -125,7 +126,7 @@ def held_studies(session: Any, team_id: int, limit: int = 1) -> list[int]:
     running studies, ``DFSM_TEAM_MAX_RUNNING``; their control step admits them when there is room)."""
     from sqlalchemy import select
 
-    from .db.models import Study
+    from ..store.models import Study
 
     return list(session.scalars(select(Study.id).where(Study.team_id == team_id, Study.status == "queued",
                                                        Study.started_at.is_(None)).order_by(Study.id).limit(limit)))
@@ -136,9 +137,9 @@ def resume_study(session: Session, team_id: int, study_id: int) -> Study:
 
     Raises
     ------
-    service.db.repository.NotFound
+    service.store.repository.NotFound
         Missing or another team's ("Study not found").
-    service.db.repository.Conflict
+    service.store.repository.Conflict
         The study is not cancelled or failed.
     """
     st = repo.get_study(session, study_id, team_id=team_id)
@@ -169,14 +170,14 @@ def delete_study(session: Session, team_id: int, study_id: int) -> None:
 
     Raises
     ------
-    service.db.repository.NotFound
+    service.store.repository.NotFound
         Missing, or another team's ("Study not found").
-    service.db.repository.Conflict
+    service.store.repository.Conflict
         The study is queued or running (cancel it first).
     """
     from sqlalchemy import delete
 
-    from .db.models import HFRequest, Iteration, ParetoPoint
+    from ..store.models import HFRequest, Iteration, ParetoPoint
 
     study = repo.get_study(session, study_id, team_id=team_id, with_state=False)
     if study.status not in (StudyStatus.DONE.value, StudyStatus.FAILED.value, StudyStatus.CANCELLED.value):
@@ -224,18 +225,3 @@ def kick(dispatcher: Any, study_id: int, *, resumed: bool = False) -> None:
     A resumed study's step also sends again the HF rows it waits on that nobody runs (the
     tasks of a cancelled study skip their rows)."""
     dispatcher.advance(int(study_id), redispatch=resumed)
-
-
-def make_dispatcher(settings: Any, sessions: Any, artifacts: Any):
-    """Celery (``settings.redis_url`` set) or a started in-process executor (embedded default)."""
-    if settings.redis_url:
-        from workers.celery_app import make_celery
-        from workers.dispatch import CeleryDispatcher
-
-        return CeleryDispatcher(make_celery(settings.redis_url))
-    from workers.executor import InProcessExecutor
-
-    ex = InProcessExecutor(sessions, artifacts)
-    ex.start()
-    ex.recover()
-    return ex

@@ -5,7 +5,7 @@
   service stores (defaults filled in, paths absolute).
 - :func:`training` says which high-fidelity runs the study's DFSM is fitted on (``None``
   when the study needs no fit: fidelity ``high``, or a ``dfsm.model`` file given).
-- :func:`plan_from_spec` builds the :class:`~workers.plans.ControllerPlan` of a spec with
+- :func:`plan_from_spec` builds the :class:`~service.orchestration.plans.ControllerPlan` of a spec with
   :func:`dfsm_core.studies.build_study`; the DFSM comes from the spec's ``dfsm.model`` or,
   for a fitted one, from the model file the study's fit step stored (``model_path``). The
   task layer never fits inside ``build_study``: the training runs are HF evaluation rows
@@ -24,7 +24,7 @@ __all__ = ["parse_spec", "normalize_spec", "Training", "training", "plan_from_sp
 
 #: Study kinds the service runs.
 SUPPORTED_KINDS = ("controller", "ccd")
-#: Kinds run by the control loop's plans (``ccd`` runs as one task, see :mod:`workers.runner`).
+#: Kinds run by the control loop's plans (``ccd`` runs as one task, see :mod:`service.orchestration.runner`).
 PLANNED_KINDS = ("controller",)
 
 

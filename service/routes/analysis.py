@@ -18,8 +18,8 @@ from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
-from ..db import repository as repo
-from ..db.models import DFSMModel, Study, Team
+from ..store import repository as repo
+from ..store.models import DFSMModel, Study, Team
 from ..deps import IdPath
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import finite_or_none
@@ -64,7 +64,7 @@ def psd_of(time: np.ndarray, data: dict, names: list[str], transient: float) -> 
 
 
 def _evaluation_series(request: Request, session: Session, team: Team, evaluation_id: int):
-    from workers.series_store import load_series
+    from service.store.series import load_series
 
     store = request.app.state.artifacts
     row = repo.get_evaluation(session, evaluation_id, team_id=team.id)
@@ -125,7 +125,7 @@ async def read_dfsm_replay(evaluation_id: IdPath, request: Request, credentials:
     state = request.app.state
 
     def work():
-        from workers.study_specs import plan_from_spec
+        from service.orchestration.study_specs import plan_from_spec
 
         session = state.read_sessions()
         try:

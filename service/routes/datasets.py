@@ -26,9 +26,9 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from .. import idempotency as idem
-from ..artifacts import ArtifactStore
-from ..db import repository as repo
-from ..db.models import DatasetKind
+from ..store.artifacts import ArtifactStore
+from ..store import repository as repo
+from ..store.models import DatasetKind
 from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..schemas.datasets import DatasetPublic, DatasetsPublic

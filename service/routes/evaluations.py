@@ -13,9 +13,9 @@ from typing import Annotated, Optional
 from fastapi import APIRouter, Query, Request
 from sqlalchemy.orm import Session
 
-from ..db import repository as repo
+from ..store import repository as repo
 from ..deps import INT32_MAX, IdPath
-from ..db.models import Team
+from ..store.models import Team
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import EvaluationPublic, EvaluationsPublic, TimeSeriesPublic, finite_or_none
 from .studies import BearerCredentials, ReadPage, team_read
@@ -61,7 +61,7 @@ async def read_timeseries(evaluation_id: IdPath, request: Request, credentials: 
                           every: Annotated[int, Query(ge=1, le=10000, description="Every n-th sample.")] = 1,
                           ) -> TimeSeriesPublic:
     """The time series an HF evaluation stored (canonical signals, SI units)."""
-    from workers.series_store import load_series, series_payload
+    from service.store.series import load_series, series_payload
 
     store = request.app.state.artifacts
 

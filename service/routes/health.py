@@ -12,9 +12,9 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import SQLAlchemyError
 
 from .. import __version__
-from ..auth import looks_like_key
-from ..db import repository as repo
-from ..db.schema import head_revisions, schema_status
+from ..store.auth import looks_like_key
+from ..store import repository as repo
+from ..store.schema import head_revisions, schema_status
 from ..deps import DatabaseDep, SettingsDep, _bearer
 from ..problems import problem_response
 from ..schemas.common import ErrorPublic

@@ -31,8 +31,8 @@ from sqlalchemy.orm import Session
 
 from .. import hf_requests as svc
 from .. import idempotency as idem
-from ..artifacts import ArtifactStore
-from ..db import repository as repo
+from ..store.artifacts import ArtifactStore
+from ..store import repository as repo
 from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..uploads import multipart_files_body

@@ -24,8 +24,8 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from .. import idempotency as idem
-from .. import models_service as svc
-from ..db import repository as repo
+from ..orchestration import models as svc
+from ..store import repository as repo
 from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..schemas.models import ModelCreate, ModelDetailPublic, ModelPublic, ModelsPublic
@@ -73,7 +73,7 @@ def create_model(body: ModelCreate, team: CurrentTeam, session: SessionDep, disp
 def _store_upload(session, store, team_id: int, staged, name: str):
     """Check an uploaded ``.dfsm.npz`` by loading it, store it content-addressed, record it ``done``."""
     from dfsm_core.dfsm import DFSM
-    from workers.model_fits import MODEL_EXT, MODEL_KIND
+    from service.orchestration.model_fits import MODEL_EXT, MODEL_KIND
 
     if not staged.filename.endswith(".npz"):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,

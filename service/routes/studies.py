@@ -22,9 +22,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from .. import idempotency as idem
-from .. import studies_service as svc
-from ..db import repository as repo
-from ..db.models import Evaluation, Team
+from ..orchestration import studies as svc
+from ..store import repository as repo
+from ..store.models import Evaluation, Team
 from ..deps import (INT32_MAX, ArtifactsDep, CurrentTeam, IdPath, Pagination, SessionDep, SettingsDep, _bearer,
                     current_team)
 from ..schemas.common import ErrorPublic
@@ -93,7 +93,7 @@ async def _lifespan(app: FastAPI):
     dispatcher = getattr(app.state, "dispatcher", None)
     owned = False
     if dispatcher is None:
-        dispatcher = svc.make_dispatcher(app.state.settings, app.state.db.sessions, app.state.artifacts)
+        dispatcher = app.state.make_dispatcher(app.state.settings, app.state.db.sessions, app.state.artifacts)
         app.state.dispatcher = dispatcher
         owned = True
     try:
@@ -116,7 +116,7 @@ def get_dispatcher(request: Request) -> Any:
     d = getattr(request.app.state, "dispatcher", None)
     if d is None:
         st = request.app.state
-        d = svc.make_dispatcher(st.settings, st.db.sessions, st.artifacts)
+        d = st.make_dispatcher(st.settings, st.db.sessions, st.artifacts)
         st.dispatcher = d
     return d
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, status
 
-from ..db import repository as repo
+from ..store import repository as repo
 from ..deps import CurrentTeam, IdPath, INT32_MAX, SessionDep, SettingsDep
 from ..schemas.common import ErrorPublic
 from ..schemas.teams import ApiKeyCreate, ApiKeyCreated, ApiKeyPublic, ApiKeysPublic, TeamPublic

@@ -63,7 +63,7 @@ class ModelPublic(ORMModel):
 
     @classmethod
     def of(cls, row: Any, **extra: Any) -> "ModelPublic":
-        from ..models_service import public_fields
+        from ..orchestration.models import public_fields
 
         return cls.model_validate({**public_fields(row), **extra})
 
@@ -81,7 +81,7 @@ class ModelDetailPublic(ModelPublic):
 
     @classmethod
     def of(cls, row: Any, **extra: Any) -> "ModelDetailPublic":
-        from ..models_service import public_fields
+        from ..orchestration.models import public_fields
 
         return cls.model_validate({**public_fields(row), "fit_report": row.fit_report, **extra})
 

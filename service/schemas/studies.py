@@ -102,7 +102,7 @@ class StudyPublic(ORMModel):
 
     @model_validator(mode="after")
     def _shown_status(self) -> "StudyPublic":
-        from ..studies_service import public_status
+        from ..orchestration.studies import public_status
 
         self.status = public_status(self.status, self.progress)
         return self

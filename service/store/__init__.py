@@ -1,6 +1,6 @@
 """The service's SQL store: models, engines/sessions, schema checks and the repository.
 
-Public names are re-exported here; the storage contract is :mod:`service.db.repository`.
+Public names are re-exported here; the storage contract is :mod:`service.store.repository`.
 """
 from . import repository
 from .models import (

@@ -28,10 +28,10 @@ Conventions
   a migration). The allowed values are the ``str`` enums below.
 - Timestamps are ``TIMESTAMP WITH TIME ZONE`` set by the database clock: ``created_at`` by
   the server default ``now()``, ``updated_at`` on every UPDATE and heartbeats/claims/finish
-  times by :func:`~service.db.types.utcnow` in the statement itself.
+  times by :func:`~service.store.types.utcnow` in the statement itself.
 - NaN and +/-inf are stored explicitly, identically on SQLite and PostgreSQL: float columns
-  use :class:`~service.db.types.Real`, JSON columns :class:`~service.db.types.JSONValue`
-  (``{"$float": "nan"}`` encoding); see :mod:`service.db.types`.
+  use :class:`~service.store.types.Real`, JSON columns :class:`~service.store.types.JSONValue`
+  (``{"$float": "nan"}`` encoding); see :mod:`service.store.types`.
 - Deleting a team deletes everything it owns; deleting a study deletes its iterations, HF
   requests and Pareto points but keeps its evaluations (``study_id`` set NULL): the cache
   outlives the study that paid for it.

@@ -1,7 +1,7 @@
 """The storage contract of the service: id-based functions over a SQLAlchemy ``Session``.
 
 Every function runs inside the caller's transaction and does not commit (use
-:func:`service.db.session.session_scope` or the API's request session). Claims and other
+:func:`service.store.session.session_scope` or the API's request session). Claims and other
 conditional changes take effect, and release their locks, at that commit: commit promptly.
 
 Rules that hold everywhere:
@@ -17,7 +17,7 @@ Rules that hold everywhere:
   evaluations (a second insert returns the existing row), ``UNIQUE(study_id, index)`` for
   iterations, ``UNIQUE(study_id, label)`` for Pareto points. Inserts use ``INSERT ... ON
   CONFLICT DO NOTHING`` (SQLite and PostgreSQL), so a duplicate never aborts the transaction.
-- Time comes from the database clock (:func:`service.db.types.utcnow`).
+- Time comes from the database clock (:func:`service.store.types.utcnow`).
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ from sqlalchemy import Select, bindparam, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, defer
 
-from ..auth import generate_api_key, hash_api_key, key_prefix, looks_like_key
+from .auth import generate_api_key, hash_api_key, key_prefix, looks_like_key
 from .models import (
     ApiKey,
     Base,

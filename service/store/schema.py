@@ -23,7 +23,7 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import Connection, Engine
 from sqlalchemy.pool import NullPool
 
-from ..config import normalize_database_url
+from .settings import normalize_database_url
 from .session import make_engine
 
 __all__ = [

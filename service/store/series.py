@@ -37,7 +37,7 @@ def _jsonable(v: Any) -> Any:
 
 def store_series(store, ts) -> str:
     """Write ``ts`` (a :class:`~dfsm_core.timeseries.TimeSeries`) to the artifact store; its relative path."""
-    from service.artifacts import ArtifactStore
+    from service.store.artifacts import ArtifactStore
 
     buf = io.BytesIO()
     meta = json.dumps({"source": ts.source, "meta": _jsonable(ts.meta)}, sort_keys=True, allow_nan=True)

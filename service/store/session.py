@@ -23,7 +23,7 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
-from ..config import normalize_database_url
+from .settings import normalize_database_url
 
 __all__ = ["make_engine", "make_session_factory", "make_read_session_factory", "session_scope", "redact_url",
            "SQLITE_BUSY_TIMEOUT_S"]

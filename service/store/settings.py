@@ -57,7 +57,7 @@ compared without surrounding blanks and case). Changing the pepper invalidates e
 API key.
 
 The per-team concurrency limits (``DFSM_TEAM_MAX_RUNNING``, ``DFSM_TEAM_MAX_QUEUED_HF``) are
-settings of the workers, which enforce them: :mod:`workers.config`.
+settings of the workers, which enforce them: :mod:`service.store.worker_settings`.
 """
 from __future__ import annotations
 
@@ -195,7 +195,7 @@ class Settings(BaseSettings):
         return self.database_url.startswith("sqlite")
 
     def engine_options(self) -> dict:
-        """Keyword arguments of :func:`service.db.session.make_engine` for the API's engine:
+        """Keyword arguments of :func:`service.store.session.make_engine` for the API's engine:
         the pool size for PostgreSQL, nothing for SQLite."""
         if self.is_sqlite:
             return {}
@@ -214,7 +214,7 @@ class Settings(BaseSettings):
                           max_variables=self.spec_max_variables, max_designs=self.spec_max_designs)
 
     def pepper(self) -> bytes:
-        """The API key pepper as bytes (for :mod:`service.auth`)."""
+        """The API key pepper as bytes (for :mod:`service.store.auth`)."""
         return self.api_key_pepper.get_secret_value().encode("utf-8")
 
 

@@ -1,7 +1,7 @@
 """Settings of the task layer (queues, time limits, heartbeats, sweeping), from the environment.
 
 Every variable has the prefix ``DFSM_``. The broker, the database and the artifact folder
-come from :class:`service.config.Settings` (``REDIS_URL``, ``DATABASE_URL``,
+come from :class:`service.store.settings.Settings` (``REDIS_URL``, ``DATABASE_URL``,
 ``DFSM_ARTIFACT_DIR``); these are the knobs of the work itself.
 
 ==============================  ========  =====================================================

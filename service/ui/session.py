@@ -37,7 +37,7 @@ def _serializer(pepper: bytes):
 
 
 def make_cookie(key_row: Any, pepper: bytes) -> str:
-    """The signed cookie value for a session of ``key_row`` (an :class:`~service.db.models.ApiKey`)."""
+    """The signed cookie value for a session of ``key_row`` (an :class:`~service.store.models.ApiKey`)."""
     return _serializer(pepper).dumps({"k": int(key_row.id), "h": key_row.key_hash[:16]})
 
 
@@ -45,7 +45,7 @@ def team_of_cookie(value: Optional[str], session: Session, pepper: bytes):
     """The team of a valid, unexpired cookie whose key is not revoked; else ``None``."""
     from itsdangerous import BadSignature
 
-    from ..db.models import ApiKey
+    from ..store.models import ApiKey
 
     if not value or len(value) > 512:
         return None
@@ -62,8 +62,8 @@ def team_of_cookie(value: Optional[str], session: Session, pepper: bytes):
 
 def key_row_of(session: Session, key: str, pepper: bytes):
     """The non-revoked :class:`ApiKey` row of a presented key, or ``None``."""
-    from ..auth import hash_api_key, looks_like_key
-    from ..db.models import ApiKey
+    from ..store.auth import hash_api_key, looks_like_key
+    from ..store.models import ApiKey
 
     key = (key or "").strip()
     if not looks_like_key(key):

@@ -60,10 +60,10 @@ def service(tmp_path, monkeypatch):
     import uvicorn
 
     from service.app import create_app
-    from service.config import Settings
-    from service.db import repository as repo
-    from service.db.schema import upgrade
-    from service.db.session import session_scope
+    from service.store.settings import Settings
+    from service.store import repository as repo
+    from service.store.schema import upgrade
+    from service.store.session import session_scope
 
     for var in ("REDIS_URL", "DFSM_REDIS_URL", "DATABASE_URL", "DFSM_DATABASE_URL"):
         monkeypatch.delenv(var, raising=False)
@@ -112,8 +112,8 @@ def browser(tmp_path):
 @pytest.fixture
 def seeded_ccd(service):
     """A done ccd study of team acme with 3 front and 2 dominated points: (id, 3, 2)."""
-    from service.db import repository as repo
-    from service.db.session import make_engine, make_session_factory, session_scope
+    from service.store import repository as repo
+    from service.store.session import make_engine, make_session_factory, session_scope
 
     base, key = service
     h = {"Authorization": f"Bearer {key}"}

@@ -17,7 +17,7 @@ Fixtures for other test modules
 ``engine``           engine on it (session-wide)
 ``sessions``         session factory on it (tables emptied before the test)
 ``fresh_db_url``     factory: a new, *empty* database URL of the current backend
-``settings``         :class:`~service.config.Settings` on ``db_url`` with a private artifact folder
+``settings``         :class:`~service.store.settings.Settings` on ``db_url`` with a private artifact folder
 ``client``           FastAPI ``TestClient`` on ``create_app(settings)``
 ``make_team``        factory: ``make_team("acme") -> TeamKey(id, name, key, headers)``
 """
@@ -36,11 +36,11 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.pool import NullPool
 
-from service.config import Settings
-from service.db import repository as repo
-from service.db.models import Base
-from service.db.schema import upgrade
-from service.db.session import make_engine, make_session_factory, session_scope
+from service.store.settings import Settings
+from service.store import repository as repo
+from service.store.models import Base
+from service.store.schema import upgrade
+from service.store.session import make_engine, make_session_factory, session_scope
 
 PG_ADMIN_URL = os.environ.get("DFSM_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
 PG_START_HINT = "pg_ctlcluster --skip-systemctl-redirect $(ls /etc/postgresql) main start"

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from dfsm_core.io import read_run
-from service.artifacts import ArtifactStore
+from service.store.artifacts import ArtifactStore
 
 from .conftest import TEST_PEPPER, row_counts, stored_files, problem
 
@@ -183,7 +183,7 @@ def test_oversized_upload_is_413_naming_the_limit(db_url, tmp_path, make_team, s
     from fastapi.testclient import TestClient
 
     from service.app import create_app
-    from service.config import Settings
+    from service.store.settings import Settings
 
     settings = Settings(database_url=db_url, artifact_dir=tmp_path / "artifacts", api_key_pepper="integration-test-pepper",
                         env="test", max_upload_bytes=1_000)
@@ -268,7 +268,7 @@ def test_health_reports_database_schema_and_redis(client, db_url, tmp_path, back
     from fastapi.testclient import TestClient
 
     from service.app import create_app
-    from service.config import Settings
+    from service.store.settings import Settings
 
     for redis_url, code in (("redis://127.0.0.1:6379/0", 200), ("redis://127.0.0.1:1/0", 503)):
         s = Settings(database_url=db_url, artifact_dir=tmp_path / "a", api_key_pepper=TEST_PEPPER, env="test",

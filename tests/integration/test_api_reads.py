@@ -15,9 +15,9 @@ import time
 import pytest
 from sqlalchemy import event
 
-from service.config import Settings
-from service.db import repository as repo
-from service.db.session import session_scope
+from service.store.settings import Settings
+from service.store import repository as repo
+from service.store.session import session_scope
 
 from .conftest import TEST_PEPPER, problem
 
@@ -33,7 +33,7 @@ SPEC = {
 
 def _seed(client, team_id: int, iterations: int = 5) -> tuple[int, int]:
     """A queued study of ``team_id`` with ``iterations`` iterations, one evaluation and a big state."""
-    from workers.study_specs import normalize_spec
+    from service.orchestration.study_specs import normalize_spec
 
     with session_scope(client.app.state.db.sessions) as s:
         st = repo.create_study(s, team_id, "seeded", "controller", "multi", normalize_spec(SPEC))

@@ -18,8 +18,8 @@ import time
 import redis
 from sqlalchemy import select
 
-from service.db.models import Evaluation, Study
-from service.db.session import session_scope
+from service.store.models import Evaluation, Study
+from service.store.session import session_scope
 
 from .test_studies_api import TINY
 from .test_worker import REDIS_URL, api, new_team, poll, redis_prefix, stack, submit, workers  # noqa: F401
@@ -89,9 +89,9 @@ def test_the_sweeper_sends_no_second_copy_of_a_queued_message(stack, api, redis_
     """With no worker consuming, the sweeper's kicks of a queued study leave one message, not one
     per sweep (the issue saw 53 copies)."""
     from workers.celery_app import make_celery
-    from workers.config import get_worker_settings
+    from service.store.worker_settings import get_worker_settings
     from workers.dispatch import CeleryDispatcher
-    from workers.runner import Context, sweep
+    from service.orchestration.runner import Context, sweep
 
     import os
     os.environ["DFSM_REDIS_KEY_PREFIX"] = redis_prefix
@@ -103,7 +103,7 @@ def test_the_sweeper_sends_no_second_copy_of_a_queued_message(stack, api, redis_
         r = redis.Redis.from_url(REDIS_URL)
         before = r.llen(f"{redis_prefix}control")
         with session_scope(stack["sessions"]) as s:
-            from service.db import repository as repo
+            from service.store import repository as repo
 
             st = repo.create_study(s, team_id, "waiting", "controller", "high", copy.deepcopy(TINY))
             sid = st.id

@@ -15,8 +15,8 @@ import json
 import pytest
 from pydantic import ValidationError
 
-from service.config import Settings
-from service.db.session import session_scope
+from service.store.settings import Settings
+from service.store.session import session_scope
 
 from .conftest import TEST_PEPPER, problem, row_counts
 from .test_models_api import recording, upload_csv
@@ -78,7 +78,7 @@ def test_integers_beyond_the_columns_are_4xx_never_500(client, make_team):
 
 
 def test_the_repository_treats_an_id_beyond_the_column_as_missing(sessions):
-    from service.db import repository as repo
+    from service.store import repository as repo
 
     with session_scope(sessions) as s:
         for n in BIG + [0, -5, True, 1.5, "7"]:
@@ -300,12 +300,12 @@ def test_team_b_can_neither_read_nor_use_anything_of_team_a(client, make_team):
 
 # ------------------------------------------------------------------ per-team limit of running studies
 def test_a_team_runs_at_most_its_limit_of_studies_at_once(sessions, make_team, tmp_path):
-    from service.artifacts import ArtifactStore
-    from service.db import repository as repo
-    from service.db.models import Study
-    from workers.config import WorkerSettings
+    from service.store.artifacts import ArtifactStore
+    from service.store import repository as repo
+    from service.store.models import Study
+    from service.store.worker_settings import WorkerSettings
     from workers.dispatch import RecordingDispatcher
-    from workers.runner import Context, advance
+    from service.orchestration.runner import Context, advance
 
     a, b = make_team("busy"), make_team("other")
     out = RecordingDispatcher()
@@ -332,10 +332,10 @@ def test_the_sweeper_removes_the_work_folders_of_killed_hf_tasks(sessions, tmp_p
     import subprocess
     import sys
 
-    from service.artifacts import ArtifactStore
-    from workers.config import WorkerSettings
+    from service.store.artifacts import ArtifactStore
+    from service.store.worker_settings import WorkerSettings
     from workers.dispatch import RecordingDispatcher
-    from workers.runner import Context, sweep_staging
+    from service.orchestration.runner import Context, sweep_staging
 
     store = ArtifactStore(tmp_path / "art").ensure()
     root = store.root / store.STAGING

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from service.db.models import Evaluation, HFRequest
+from service.store.models import Evaluation, HFRequest
 
 from tests.fixtures.stand_in_runs import stand_in_run
 
@@ -296,7 +296,7 @@ def test_oversized_upload_is_413_and_stores_nothing(db_url, tmp_path, make_team,
     from fastapi.testclient import TestClient
 
     from service.app import create_app
-    from service.config import Settings
+    from service.store.settings import Settings
 
     settings = Settings(database_url=db_url, artifact_dir=tmp_path / "artifacts", api_key_pepper=TEST_PEPPER,
                         env="test", redis_url=None, max_upload_bytes=1_000_000)

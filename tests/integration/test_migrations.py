@@ -8,10 +8,10 @@ from alembic.runtime.migration import MigrationContext
 from sqlalchemy import inspect
 from typer.testing import CliRunner
 
-from service.db import schema
-from service.db.models import Base
-from service.db.schema import SchemaError, check_schema, downgrade, schema_status, upgrade
-from service.db.session import make_engine
+from service.store import schema
+from service.store.models import Base
+from service.store.schema import SchemaError, check_schema, downgrade, schema_status, upgrade
+from service.store.session import make_engine
 
 from .conftest import TEST_PEPPER
 
@@ -62,7 +62,7 @@ def test_upgrade_from_empty_to_head_matches_the_models_and_downgrades_to_base(fr
 
 def test_app_refuses_an_empty_schema(fresh_db_url, tmp_path):
     from service.app import create_app
-    from service.config import Settings
+    from service.store.settings import Settings
 
     url = fresh_db_url()
     settings = Settings(database_url=url, artifact_dir=tmp_path / "a", api_key_pepper=TEST_PEPPER, env="test")
@@ -78,7 +78,7 @@ def test_app_refuses_an_empty_schema(fresh_db_url, tmp_path):
 
 def test_app_refuses_an_out_of_date_or_unknown_schema(db_url, engine, tmp_path, monkeypatch):
     from service.app import create_app
-    from service.config import Settings
+    from service.store.settings import Settings
 
     settings = Settings(database_url=db_url, artifact_dir=tmp_path / "a", api_key_pepper=TEST_PEPPER, env="test")
     # a newer service version whose head is 0004: the database at 0003 is out of date
@@ -153,7 +153,7 @@ def test_cli_db_upgrade_team_create_and_serve(cli, fresh_db_url, monkeypatch, tm
     from fastapi.testclient import TestClient
 
     from service.app import create_app
-    from service.config import Settings
+    from service.store.settings import Settings
 
     with TestClient(create_app(Settings())) as client:
         for k in (key, key2):

@@ -14,13 +14,13 @@ import pytest
 from sqlalchemy import update
 
 from dfsm_core.dfsm import DFSM
-from service.db import repository as repo
-from service.db.models import DFSMModel
-from service.db.session import session_scope
-from workers.config import WorkerSettings
+from service.store import repository as repo
+from service.store.models import DFSMModel
+from service.store.session import session_scope
+from service.store.worker_settings import WorkerSettings
 from workers.dispatch import RecordingDispatcher
-from workers.model_fits import run_model_fit, sweep_models
-from workers.runner import Context
+from service.orchestration.model_fits import run_model_fit, sweep_models
+from service.orchestration.runner import Context
 
 from .conftest import row_counts, problem
 

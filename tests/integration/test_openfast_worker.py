@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from service.db.models import Study
-from service.db.session import session_scope
+from service.store.models import Study
+from service.store.session import session_scope
 
 from .test_worker import (  # noqa: F401 - fixtures
     ROOT,

@@ -1,4 +1,4 @@
-"""The storage contract (service.db.repository), run against SQLite AND PostgreSQL.
+"""The storage contract (service.store.repository), run against SQLite AND PostgreSQL.
 
 Concurrency is real: the race tests use separate sessions (separate connections) in
 separate threads, released together by a barrier.
@@ -14,9 +14,9 @@ from typing import Callable
 import pytest
 from sqlalchemy import func, select, text, update
 
-from service.db import repository as repo
-from service.db.models import ApiKey, Evaluation, Iteration, Study
-from service.db.session import session_scope
+from service.store import repository as repo
+from service.store.models import ApiKey, Evaluation, Iteration, Study
+from service.store.session import session_scope
 
 PEPPER = b"contract-pepper"
 
@@ -194,7 +194,7 @@ def test_second_tell_of_a_finished_result_is_a_logged_no_op(sessions, caplog):
     with session_scope(sessions) as s:
         assert repo.put_evaluation_result(s, ev, "done", metrics={"del_twr": 1.5, "std": math.nan},
                                           artifacts={"outb": "hf/x.outb"}) is True
-    with caplog.at_level(logging.INFO, logger="service.db.repository"), session_scope(sessions) as s:
+    with caplog.at_level(logging.INFO, logger="service.store.repository"), session_scope(sessions) as s:
         assert repo.put_evaluation_result(s, ev, "done", metrics={"del_twr": 99.0}) is False
         assert repo.put_evaluation_result(s, ev, "failed", reason="late failure") is False
     assert "already done; second result ignored" in caplog.text

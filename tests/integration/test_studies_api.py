@@ -15,8 +15,8 @@ import time
 import numpy as np
 import pytest
 
-from service.db import repository as repo
-from service.db.session import session_scope
+from service.store import repository as repo
+from service.store.session import session_scope
 
 from .conftest import row_counts, problem
 
@@ -269,8 +269,8 @@ def test_malformed_bodies_are_422(client, make_team):
 def _seed_study(client, team_id: int) -> tuple[int, int]:
     """A study of ``team_id`` with one iteration and one evaluation with a time series (no run)."""
     from dfsm_core.timeseries import TimeSeries
-    from workers.series_store import store_series
-    from workers.study_specs import normalize_spec
+    from service.store.series import store_series
+    from service.orchestration.study_specs import normalize_spec
 
     spec = normalize_spec(TINY)
     rel = store_series(client.app.state.artifacts, TimeSeries(np.arange(5.0), {"gen_speed": np.ones(5)}, "t"))
@@ -421,8 +421,8 @@ def test_awaiting_hf_is_shown_only_while_hf_requests_wait(client, make_team):
     """A study whose HF rows the service computes itself (reference backend, in-process or on
     the hifi workers) is ``running`` to its users, although the control loop stores
     ``awaiting_hf``; only a study waiting for uploads (HF requests) shows ``awaiting_hf``."""
-    from service.db import repository as repo
-    from service.db.session import session_scope
+    from service.store import repository as repo
+    from service.store.session import session_scope
 
     team = make_team("acme")
     with session_scope(client.app.state.db.sessions) as s:

@@ -84,8 +84,8 @@ def test_stored_model_refusals_name_the_field_and_store_nothing(client, fitted, 
     ]
     # team A's model by its server path (absolute, or the name inside the artifact folder): refused as
     # any path outside the allowed folders is (none by default), with the same answer as a missing file
-    from service.db import repository as repo
-    from service.db.session import session_scope
+    from service.store import repository as repo
+    from service.store.session import session_scope
 
     with session_scope(client.app.state.db.sessions) as s:
         rel = repo.get_model(s, mid).artifact_path

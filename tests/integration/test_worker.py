@@ -30,11 +30,11 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select, text
 
-from service.config import Settings
-from service.db import repository as repo
-from service.db.models import Evaluation, Study
-from service.db.schema import upgrade
-from service.db.session import make_engine, make_session_factory, session_scope
+from service.store.settings import Settings
+from service.store import repository as repo
+from service.store.models import Evaluation, Study
+from service.store.schema import upgrade
+from service.store.session import make_engine, make_session_factory, session_scope
 
 from .conftest import TEST_PEPPER
 from .test_studies_api import TINY
@@ -140,7 +140,7 @@ def workers(stack):
 def api(stack, redis_prefix):
     """The API on the same database and broker (messages go to the worker subprocesses)."""
     from service.app import create_app
-    from workers.config import get_worker_settings
+    from service.store.worker_settings import get_worker_settings
 
     mp = pytest.MonkeyPatch()
     mp.setenv("DFSM_REDIS_KEY_PREFIX", redis_prefix)
@@ -191,7 +191,7 @@ def duplicates(stack, team_id) -> list:
 
 
 def study_rows(stack, sid) -> list[Evaluation]:
-    from service.studies_service import study_rows as ids_of
+    from service.orchestration.studies import study_rows as ids_of
 
     with session_scope(stack["sessions"]) as s:
         st = s.get(Study, sid)
@@ -213,8 +213,8 @@ def assert_same(opt: dict, ref: dict) -> None:
 
 def run_embedded(spec, tmp: Path) -> dict:
     """The same study with the in-process executor on its own SQLite database."""
-    from service.artifacts import ArtifactStore
-    from service.studies_service import kick, submit_study
+    from service.store.artifacts import ArtifactStore
+    from service.orchestration.studies import kick, submit_study
     from workers.executor import InProcessExecutor
 
     url = f"sqlite:///{tmp / 'embedded.db'}"

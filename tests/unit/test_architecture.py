@@ -30,7 +30,7 @@ PACKAGES = ("dfsm_core", "service", "workers")
 
 #: The only modules of ``service`` that may import ``workers``: they pick and build the
 #: dispatcher (Celery or the in-process executor) and hand it to the layers below.
-ROOTS = {"service.wiring", "service.cli_admin"}
+ROOTS = {"service.wiring", "service.app", "service.cli_admin"}
 
 #: Function-local first-party imports are allowed only where they break no cycle (the test
 #: below checks it). They exist to keep ``dfsm``'s numerical commands and ``--help`` quick:
@@ -155,6 +155,8 @@ def _reaches(edges: dict[str, dict[str, int]] | dict[str, set[str]], start: str,
 
 
 def _layer(mod: str) -> str:
+    if mod == "service":  # the package itself: its version, nothing imported (test below)
+        return "core"
     if mod.startswith("dfsm_core"):
         return "core"
     if mod == "service.store" or mod.startswith("service.store."):
@@ -236,6 +238,11 @@ def test_no_function_local_import_dodges_a_cycle():
                 bad.append(f"{MODULES[u].relative_to(REPO)}:{line}: {u} imports {v} in a function; "
                            f"at module level it would close {' -> '.join([u] + back)}")
     assert not bad, "function-local imports that dodge a cycle:\n" + "\n".join(sorted(bad))
+
+
+def test_the_service_package_itself_imports_nothing():
+    # every layer runs service/__init__.py; it must not pull a layer in
+    assert not TOP.get("service") and not LOCAL.get("service")
 
 
 @pytest.mark.parametrize("mod", ["dfsm_core"])

@@ -318,7 +318,7 @@ def test_dfsm_spec_commands(tmp_path):
 
 
 def test_env_settings_build_the_limits(monkeypatch):
-    from service.config import Settings
+    from service.store.settings import Settings
 
     monkeypatch.setenv("DFSM_SPEC_MAX_SEEDS", "3")
     monkeypatch.setenv("DFSM_SPEC_FILE_ROOTS", os.pathsep.join(["/data/decks", "/data/models"]))
