@@ -144,7 +144,7 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
     """
     from dfsm_core.hf.external import UploadError as BadFiles
     from dfsm_core.hf.external import accept_upload
-    from service.orchestration.runner import studies_ready
+    from service.orchestration.hf_publish import studies_ready
     from service.store.series import store_series
 
     req = check_pending(session, team_id, request_id)

@@ -41,7 +41,7 @@ from kombu import Queue
 
 from dfsm_core.hf.openfast_runner import _VERSION
 from service.orchestration.model_fits import sweep_models
-from service.orchestration.runner import sweep
+from service.orchestration.sweeper import sweep
 from service.store.settings import get_settings
 from service.store.worker_settings import CONTROL, HIFI, LOFI, QUEUES, get_worker_settings
 

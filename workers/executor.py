@@ -29,7 +29,11 @@ from service.store.session import session_scope
 
 from service.store.worker_settings import WorkerSettings, get_worker_settings
 from service.orchestration.plan_cache import PlanCache
-from service.orchestration.runner import Context, advance, run_hifi, run_lofi, sweep
+from service.orchestration.context import Context
+from service.orchestration.hifi import run_hifi
+from service.orchestration.lofi import run_lofi
+from service.orchestration.runner import advance
+from service.orchestration.sweeper import sweep
 
 __all__ = ["InProcessExecutor"]
 

@@ -26,7 +26,11 @@ from typing import Any, Optional
 from celery import current_app, shared_task
 
 from service.orchestration.model_fits import run_model_fit, sweep_models
-from service.orchestration.runner import Context, advance, on_chord_error, run_hifi, run_lofi, sweep
+from service.orchestration.context import Context
+from service.orchestration.hifi import on_chord_error, run_hifi
+from service.orchestration.lofi import run_lofi
+from service.orchestration.runner import advance
+from service.orchestration.sweeper import sweep
 from service.store.artifacts import ArtifactStore
 from service.store.session import make_engine, make_session_factory
 from service.store.settings import get_settings

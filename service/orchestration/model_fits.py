@@ -38,6 +38,8 @@ from service.store import repository as repo
 from service.store.models import DFSMModel, ModelStatus
 from service.store.session import session_scope
 
+from .context import _fault, _Heartbeat, public_reason
+
 __all__ = ["run_model_fit", "sweep_models", "store_model_file", "MODEL_KIND", "MODEL_EXT"]
 
 logger = logging.getLogger(__name__)
@@ -105,8 +107,6 @@ def _fit(ctx: Any, model_id: int, spec: dict) -> dict:
 
 def run_model_fit(ctx: Any, model_id: int) -> str:
     """Fit model ``model_id`` (see the module docstring); idempotent. Returns what it did."""
-    from .runner import _fault, _Heartbeat, public_reason
-
     me = f"fit@{ctx.worker}"
     with session_scope(ctx.sessions) as s:
         try:

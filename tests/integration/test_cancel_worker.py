@@ -91,7 +91,8 @@ def test_the_sweeper_sends_no_second_copy_of_a_queued_message(stack, api, redis_
     from workers.celery_app import make_celery
     from service.store.worker_settings import get_worker_settings
     from workers.dispatch import CeleryDispatcher
-    from service.orchestration.runner import Context, sweep
+    from service.orchestration.context import Context
+    from service.orchestration.sweeper import sweep
 
     import os
     os.environ["DFSM_REDIS_KEY_PREFIX"] = redis_prefix

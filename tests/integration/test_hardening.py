@@ -305,7 +305,8 @@ def test_a_team_runs_at_most_its_limit_of_studies_at_once(sessions, make_team, t
     from service.store.models import Study
     from service.store.worker_settings import WorkerSettings
     from workers.dispatch import RecordingDispatcher
-    from service.orchestration.runner import Context, advance
+    from service.orchestration.context import Context
+    from service.orchestration.runner import advance
 
     a, b = make_team("busy"), make_team("other")
     out = RecordingDispatcher()
@@ -335,7 +336,8 @@ def test_the_sweeper_removes_the_work_folders_of_killed_hf_tasks(sessions, tmp_p
     from service.store.artifacts import ArtifactStore
     from service.store.worker_settings import WorkerSettings
     from workers.dispatch import RecordingDispatcher
-    from service.orchestration.runner import Context, sweep_staging
+    from service.orchestration.context import Context
+    from service.orchestration.sweeper import sweep_staging
 
     store = ArtifactStore(tmp_path / "art").ensure()
     root = store.root / store.STAGING

@@ -20,7 +20,7 @@ from service.store.session import session_scope
 from service.store.worker_settings import WorkerSettings
 from workers.dispatch import RecordingDispatcher
 from service.orchestration.model_fits import run_model_fit, sweep_models
-from service.orchestration.runner import Context
+from service.orchestration.context import Context
 
 from .conftest import row_counts, problem
 
