@@ -91,6 +91,22 @@ def test_dfsm_run_finishes_and_prints_the_optimum(tmp_path, study_file):
     assert res["optimum"]["improvement"] == pytest.approx(expected, rel=1e-12)
     assert res["optimum"]["improvement"] >= 0, "the optimum is never worse than x0, which it evaluated"
     assert res["optimum"]["converged"] is False and isinstance(res["optimum"]["at_bounds"], list)
+    # what the command printed is the high fidelity's answer at those points: evaluated afresh
+    # with the library on the same spec, the optimum and the baseline have the same DEL_t
+    from dfsm_core.studies import StudySpec, build_study, load_study
+
+    d = load_study(study_file).to_dict()
+    d["fidelity"] = "high"
+    d.pop("dfsm", None)
+    d["optimizer"] = {}
+    _, ev, x0 = build_study(StudySpec.from_dict(d))
+    assert x0 == base["x"]
+    at_x0, at_opt = ev.evaluate([dict(x0), dict(x)], "high")
+    assert res["optimum"]["objective"] == pytest.approx(at_opt.metrics["del_t"], rel=1e-9)
+    assert float(lines["objective"].split()[0]) == pytest.approx(at_opt.metrics["del_t"], rel=1e-5)
+    assert base["objective"] == pytest.approx(at_x0.metrics["del_t"], rel=1e-9)
+    assert res["optimum"]["constraints"]["overspeed_ratio"] == pytest.approx(at_opt.metrics["overspeed_ratio"],
+                                                                            rel=1e-9)
 
     # an HF budget: the centre and its 2 FD points fit, the first candidate does not
     import yaml

@@ -166,7 +166,7 @@ def test_update_from_short_noisy_runs_beats_a_cold_fit_of_the_same_runs():
     short = [simulate_known(changed, w, 160.0, 0.02, seed=5, noise=0.03) for w in WINDS]
     spec = exact_spec(smooth_hz=1.0, transient=20.0, min_duration=60.0)
     cold = fit_dfsm(short, spec)
-    warm = update_dfsm(nominal, short, spec, prior_weight=0.05)
+    warm = update_dfsm(nominal, short, spec, prior_weight=1.0)
     st = cold.structure
     rows = st.unknown_rows
 
@@ -180,7 +180,11 @@ def test_update_from_short_noisy_runs_beats_a_cold_fit_of_the_same_runs():
         return float(np.max(e))
 
     e_warm, e_cold = err(warm), err(cold)
-    assert e_warm < 0.75 * e_cold, (e_warm, e_cold)  # measured: 1.14 vs 1.75
+    # the worst derivative row of the cold fit is no better than its mean (NRMSE 1.75); the
+    # warm update predicts every row of every bin (measured worst 0.56; with prior_weight
+    # 0.05 it was 1.14, worse than the row's mean)
+    assert e_warm < 0.7, (e_warm, e_cold)
+    assert e_warm < 0.5 * e_cold, (e_warm, e_cold)
     assert warm.report["max_real_eig_grid"] < 0
 
 

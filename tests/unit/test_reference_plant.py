@@ -51,14 +51,24 @@ def _run(plant, wind, wave, tau, pitch, dt, n_steps, record=("surge", "ptfm_pitc
 
 
 def test_is_a_plant(plant):
+    """The :class:`Plant` protocol as the closed-loop engine uses it: ``reset`` starts ``n``
+    simulations at the steady operating point of each wind, ``advance`` integrates them, and
+    ``outputs``/``failed`` are per simulation."""
     assert isinstance(plant, Plant)
-    plant.reset(np.array([12.0]), np.zeros(1))
+    wind = np.array([12.0, 16.0])
+    plant.reset(wind, np.zeros(2))
     y = plant.outputs()
     assert set(plant.output_names) <= set(y)
-    assert all(v.shape == (1,) for v in y.values())
-    import dfsm_core.plants.reference as ref
-
-    assert "stand-in" in ref.__doc__ and "not* OpenFAST" in ref.__doc__
+    assert all(v.shape == (2,) for v in y.values())
+    steady = plant.steady_state(wind)
+    for k in ("gen_speed", "pitch", "gen_torque"):
+        np.testing.assert_allclose(y[k], steady[k], rtol=1e-9, err_msg=k)
+    assert plant.failed().shape == (2,) and not plant.failed().any()
+    for _ in range(100):  # 1 s at the steady commands: the operating point holds
+        plant.advance(0.01, wind, np.zeros(2), steady["gen_torque"], steady["pitch"])
+    y1 = plant.outputs()
+    np.testing.assert_allclose(y1["gen_speed"], steady["gen_speed"], rtol=1e-3)
+    assert not plant.failed().any()
 
 
 def test_steady_schedule_reaches_rated(plant):

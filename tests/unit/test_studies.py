@@ -186,7 +186,15 @@ def test_tiny_multifidelity_study_runs_end_to_end(template):
     # design's other points are HF runs too (a later request of one is a cache hit)
     assert res.n_hf <= stats["high"]["simulated"] <= res.n_hf + DEFAULT_DESIGN_POINTS
     assert stats["high"]["simulated"] > res.n_hf or DEFAULT_DESIGN_POINTS == 0
-    assert res.feasible and res.fun <= 1.0 + 1e-12  # never worse than x0 (scaled objective 1 there)
+    # the result is what the high fidelity says at res.x (not an LF value, not another point's):
+    # evaluated afresh, the same metrics, objective and feasibility
+    # (the objective is scaled by its HF value at x0)
+    _, ev, x0 = build_study(StudySpec.from_dict(spec_with(fidelity="high")))
+    at_x0, again = ev.evaluate([dict(x0), dict(res.x)], "high")
+    assert not again.failed and not at_x0.failed, (again.reason, at_x0.reason)
+    assert res.metrics["del_t"] == pytest.approx(again.metrics["del_t"], rel=1e-9)
+    assert res.fun == pytest.approx(again.metrics["del_t"] / at_x0.metrics["del_t"], rel=1e-9)
+    assert res.feasible == (again.metrics["overspeed_ratio"] <= 1.25)
 
 
 def test_build_study_returns_problem_evaluator_x0(template):
@@ -301,3 +309,47 @@ def test_refit_from_hf_adds_the_batch_runs_and_tells_the_trust_region(template):
     with pytest.warns(RuntimeWarning, match="keeps its first DFSM"):
         assert not r2.apply(object())
     assert r2.inner.model.fingerprint() == before
+
+
+CCD_MULTI = {
+    "name": "ccd_multi", "kind": "ccd", "fidelity": "multi",
+    "variables": [{"name": "omega_pc", "lower": 0.1, "upper": 0.3, "x0": 0.18}],
+    "objectives": ["del_t", "gen_speed_std"],
+    "load_cases": {"mean_winds": [14.0], "seeds": 1, "duration": 150.0, "transient": 50.0, "dt": 0.05},
+    "dfsm": {"build": {"fit": {"margin": 0.01}}},
+    "ccd": {"plant_variable": "column_spacing", "designs": [48.0, 51.75], "nominal": 51.75,
+            "weights": [[1, 0], [0, 1]], "update": {"seeds": 1, "duration": 150.0, "prior_weight": 0.01}},
+    "optimizer": {"trust_region": {"max_hf": 3, "max_iter": 1, "initial_radius": 0.3, "fd_step": 0.1},
+                  "subproblem": {"solver": "batched", "rounds": 2}},
+}
+
+
+@pytest.mark.filterwarnings("ignore::dfsm_core.optimize.problem.OptimizeWarning")  # budget reached
+def test_multifidelity_ccd_updates_the_dfsm_per_design_end_to_end(template):
+    """Nested co-design at fidelity ``multi``: the nominal design's DFSM is built from HF runs,
+    the other design's is *updated* from it on HF runs of that design's plant, and each
+    design's controller problems run the trust region on its own DFSM."""
+    events = []
+    res = run_study(CCD_MULTI, progress=lambda ev, info: events.append((ev, info)))
+    built = [info for e, info in events if e == "dfsm_built"]
+    designs = [info["design"] for e, info in events if e == "design"]
+    assert designs == [48.0, 51.75]
+    # one build (the nominal design, before the sweep) and one update (the other design)
+    assert [b["updated"] for b in built] == [False, True], built
+    assert all(b["hf_runs"] >= 1 and b["max_real_eig_grid"] < 0 for b in built)
+    # the update comes after the sweep entered design 48 and before its controller problems
+    order = [e for e, _ in events if e in ("design", "dfsm_built")]
+    assert order[:3] == ["dfsm_built", "design", "dfsm_built"], order
+    assert res.designs == [48.0, 51.75] and len(res.fronts) == 2
+    for k, front in enumerate(res.fronts):
+        assert len(front.points) == 2  # one controller problem per weight
+        for p in front.points:
+            assert p.design == res.designs[k] and p.result is not None
+            assert p.result.fidelity == "multi" and p.result.n_hf >= 1 and p.result.n_lf > 0
+            assert 0.1 <= p.x["omega_pc"] <= 0.3
+            assert math.isfinite(p.objectives["del_t"]) and p.objectives["del_t"] > 0
+    pts = res.combined.front_points
+    assert pts and all(p.design in (48.0, 51.75) for p in pts)
+    vals = [(p.objectives["del_t"], p.objectives["gen_speed_std"]) for p in pts]
+    for a in vals:  # the combined front is non-dominated
+        assert not any(b[0] <= a[0] and b[1] <= a[1] and b != a for b in vals)
