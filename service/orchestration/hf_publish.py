@@ -14,16 +14,7 @@ from service.store import repository as repo
 from service.store.models import Evaluation, HFRequest, HFRequestStatus, Study
 
 from .plans import Plan
-from .context import (
-    AWAITING,
-    _EV_DONE,
-    _EV_FAILED,
-    _EV_PENDING,
-    _EV_RUNNING,
-    _EXTERNAL,
-    _rows_by_id,
-    team_fields,
-)
+from .context import (AWAITING, _EV_DONE, _EV_FAILED, _EV_PENDING, _EV_RUNNING, _EXTERNAL, _rows_by_id, team_fields)
 
 __all__ = ["studies_ready", "open_hf_requests"]
 

@@ -21,17 +21,8 @@ from service.store.session import session_scope
 
 from .plans import CaseOutcome
 from .context import (
-    AWAITING,
-    TERMINAL,
-    _EV_DONE,
-    _EV_FAILED,
-    _EV_PENDING,
-    _EXTERNAL,
-    _Heartbeat,
-    _fault,
-    _studies_waiting_on,
-    public_reason,
-    team_fields,
+    AWAITING, TERMINAL, _EV_DONE, _EV_FAILED, _EV_PENDING, _EXTERNAL, _Heartbeat, _fault,
+    _studies_waiting_on, public_reason, team_fields,
 )
 from .hf_publish import studies_ready
 

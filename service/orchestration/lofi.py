@@ -22,22 +22,8 @@ from service.store.session import session_scope
 from .drivers import driver_from_state
 from .ccd import _Abort, _ccd_reply
 from .context import (
-    QUEUED,
-    RUNNING,
-    _Heartbeat,
-    _LOFI_KINDS,
-    _Snapshot,
-    _cas_claim,
-    _envelope,
-    _fail_study,
-    _fault,
-    _heartbeat_claim,
-    _model_path,
-    _release,
-    _rows_by_id,
-    _start_held,
-    public_reason,
-    team_fields,
+    QUEUED, RUNNING, _Heartbeat, _LOFI_KINDS, _Snapshot, _cas_claim, _envelope, _fail_study, _fault,
+    _heartbeat_claim, _model_path, _release, _rows_by_id, _start_held, public_reason, team_fields,
 )
 
 __all__ = ["run_lofi"]

@@ -84,30 +84,9 @@ from .drivers import Driver, driver_from_state
 from .plans import CaseOutcome, Plan
 from .ccd import _step_ccd
 from .context import (
-    AWAITING,
-    DONE,
-    FAILED,
-    QUEUED,
-    RUNNING,
-    TERMINAL,
-    _EV_DONE,
-    _EV_FAILED,
-    _EV_PENDING,
-    _Heartbeat,
-    _LOFI_KINDS,
-    _MAX_LOOPS,
-    _Snapshot,
-    _envelope,
-    _fail_study,
-    _fault,
-    _heartbeat_claim,
-    _model_path,
-    _release,
-    _rows_by_id,
-    _same_point,
-    _start_held,
-    _team_has_room,
-    public_reason,
+    AWAITING, DONE, FAILED, QUEUED, RUNNING, TERMINAL, _EV_DONE, _EV_FAILED, _EV_PENDING, _Heartbeat,
+    _LOFI_KINDS, _MAX_LOOPS, _Snapshot, _envelope, _fail_study, _fault, _heartbeat_claim, _model_path,
+    _release, _rows_by_id, _same_point, _start_held, _team_has_room, public_reason,
 )
 from .hf_publish import _close_hf_requests, _hf_room, _publish_hf_requests, open_hf_requests
 from .persist import _handoff_lofi, _persist

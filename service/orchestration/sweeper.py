@@ -16,14 +16,7 @@ from service.store.session import session_scope
 
 from .dispatch import send_once
 from .context import (
-    AWAITING,
-    QUEUED,
-    _EV_DONE,
-    _EV_FAILED,
-    _EV_RUNNING,
-    _rows_by_id,
-    _studies_waiting_on,
-    _terminal,
+    AWAITING, QUEUED, _EV_DONE, _EV_FAILED, _EV_RUNNING, _rows_by_id, _studies_waiting_on, _terminal,
     _waiting_study,
 )
 
