@@ -1,21 +1,19 @@
-"""The task layer: the control loop of a study, its Celery tasks and the in-process executor.
+"""The task adapters: Celery tasks and the in-process executor over the control loop.
+
+The control loop itself (claim, advance, persist, enqueue) is :mod:`service.orchestration`;
+this package only runs its functions: on Celery workers or in the API/CLI process.
 
 Modules
 -------
-- :mod:`service.orchestration.runner`: the control loop (:func:`~service.orchestration.runner.advance`), the ``lofi`` and
-  ``hifi`` work, the sweeper. Plain functions over ids and the database; Celery and the
-  embedded executor are two shells around them.
-- :mod:`service.orchestration.drivers`: resumable ask/tell drivers with JSON state (the multi-fidelity trust
-  region; ``run_single`` by deterministic replay for LF-only and HF-only studies).
-- :mod:`service.orchestration.plans`: a study as the loop sees it (problem, driver, LF batches, HF rows of
-  one point at one load case, aggregation), cached per process.
-- :mod:`service.orchestration.study_specs`: stored specs <-> :mod:`dfsm_core.studies`.
-- :mod:`workers.dispatch`: how work is sent (:class:`~workers.dispatch.Dispatcher`; Celery).
-- :mod:`workers.executor`: the embedded default (no Redis): the same tasks in-process.
 - :mod:`workers.celery_app`, :mod:`workers.tasks`: the Celery app (queues ``control``,
-  ``lofi``, ``hifi``) and its thin tasks.
-- :mod:`service.store.series`: HF time series as content-addressed artifacts.
-- :mod:`service.store.worker_settings`: time limits, heartbeats, stale times, sweep period.
+  ``lofi``, ``hifi``) and its thin tasks (``advance``, ``run_lofi``, ``run_hifi``, ``sweep``,
+  ``run_model_fit`` of :mod:`service.orchestration`).
+- :mod:`workers.dispatch`: :class:`~workers.dispatch.CeleryDispatcher`, the
+  :class:`~service.orchestration.dispatch.Dispatcher` that sends Celery messages by task name.
+- :mod:`workers.executor`: the embedded default (no Redis): the same functions in-process.
+
+Settings of the work (time limits, heartbeats, stale times, sweep period) are
+:mod:`service.store.worker_settings`.
 
 Data flow of one study
 ----------------------

@@ -30,6 +30,7 @@ from service.store.session import session_scope
 from service.store.worker_settings import WorkerSettings, get_worker_settings
 from service.orchestration.plan_cache import PlanCache
 from service.orchestration.context import Context
+from service.orchestration.model_fits import queued_models, run_model_fit, sweep_models
 from service.orchestration.hifi import run_hifi
 from service.orchestration.lofi import run_lofi
 from service.orchestration.runner import advance
@@ -90,8 +91,6 @@ class InProcessExecutor:
 
     def fit_model(self, model_id: int) -> None:
         """The fit job of a DFSM model (``POST /v1/models``; :mod:`service.orchestration.model_fits`)."""
-        from service.orchestration.model_fits import run_model_fit
-
         self._put(f"fit_model({model_id})", lambda: run_model_fit(self.ctx, model_id))
 
     def send_once(self, name: str, *args: Any) -> bool:
@@ -168,8 +167,6 @@ class InProcessExecutor:
 
     def _recover_models(self) -> None:
         """Sweep the model fits once and send every fit left queued (start-up of a process)."""
-        from service.orchestration.model_fits import queued_models, sweep_models
-
         try:
             swept = sweep_models(self.ctx)  # sends what it requeues or kicks
             sent = set(swept["models_requeued"]) | set(swept["models_kicked"])
@@ -226,6 +223,4 @@ class InProcessExecutor:
 
 
 def _sweep_models(ctx: Context) -> dict:
-    from service.orchestration.model_fits import sweep_models
-
     return sweep_models(ctx)

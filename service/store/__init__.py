@@ -1,6 +1,10 @@
-"""The service's SQL store: models, engines/sessions, schema checks and the repository.
+"""Persistence, shared by the API and the workers: SQL models, engines/sessions, schema checks,
+the repository (:mod:`service.store.repository`, per aggregate), the artifact folder
+(:mod:`.artifacts`, :mod:`.series`) and the settings (:mod:`.settings`, :mod:`.worker_settings`).
 
-Public names are re-exported here; the storage contract is :mod:`service.store.repository`.
+It imports :mod:`dfsm_core` and nothing else of the project (``tests/unit/test_architecture.py``).
+Public names of the SQL store are re-exported here; the storage contract is
+:mod:`service.store.repository`.
 """
 from . import repository
 from .models import (
