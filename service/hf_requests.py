@@ -36,6 +36,10 @@ from .store import repository as repo
 from .store.models import EvalState, Evaluation, HFRequest, HFRequestStatus, Study
 from .schemas.hf_requests import HFRequestCasePublic, HFRequestPublic, HFRequestUploadPublic
 from .uploads import ParsedUpload, UploadError
+from service.orchestration.plans import PlanCache
+from service.orchestration.hf_publish import studies_ready
+from service.store.series import store_series
+from .store.artifacts import ArtifactStore as _AS
 
 __all__ = ["FILE_FIELD", "manifest_of", "to_public", "check_pending", "ingest_results", "plans"]
 
@@ -51,8 +55,6 @@ def plans():
     """The plan cache of this process (the studies' evaluators, for scoring uploads)."""
     global _PLANS
     if _PLANS is None:
-        from service.orchestration.plans import PlanCache
-
         _PLANS = PlanCache(size=4)
     return _PLANS
 
@@ -144,8 +146,6 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
     """
     from dfsm_core.hf.external import UploadError as BadFiles
     from dfsm_core.hf.external import accept_upload
-    from service.orchestration.hf_publish import studies_ready
-    from service.store.series import store_series
 
     req = check_pending(session, team_id, request_id)
     files = parsed.check_parts(FILE_FIELD)
@@ -221,8 +221,6 @@ def ingest_results(session: Session, store: ArtifactStore, team_id: int, request
 def _content_used_elsewhere(session: Session, team_id: int, pairs) -> list[str]:
     """Files whose exact content already answers an HF evaluation of another design point (or
     of another case) of the team: one OpenFAST run cannot be the run of two design points."""
-    from .store.artifacts import ArtifactStore as _AS
-
     names = {}
     for row, staged in pairs:
         ext = staged.filename[staged.filename.rfind("."):].lower()

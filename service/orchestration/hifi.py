@@ -25,6 +25,7 @@ from .context import (
     _studies_waiting_on, public_reason, team_fields,
 )
 from .hf_publish import studies_ready
+from ..store.series import store_series
 
 __all__ = ["run_hifi", "on_chord_error"]
 
@@ -112,8 +113,6 @@ def run_hifi(ctx: Context, evaluation_id: int, study_id: int, in_chord: bool = F
                             result = CaseOutcome.fail(public_reason(exc))
                     artifacts = None
                     if ctx.artifacts is not None and (result.series is not None or result.files):
-                        from ..store.series import store_series
-
                         artifacts = {}
                         if result.series is not None:
                             artifacts["timeseries"] = store_series(ctx.artifacts, result.series)

@@ -25,6 +25,9 @@ from .context import (
     QUEUED, RUNNING, _Heartbeat, _LOFI_KINDS, _Snapshot, _cas_claim, _envelope, _fail_study, _fault,
     _heartbeat_claim, _model_path, _release, _rows_by_id, _start_held, public_reason, team_fields,
 )
+from ..store.series import load_series
+from .study_specs import training
+from service.store.artifacts import ArtifactStore
 
 __all__ = ["run_lofi"]
 
@@ -137,9 +140,6 @@ class _StoredRuns:
 def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
     from dfsm_core.studies import fit_dfsm_at
 
-    from ..store.series import load_series
-    from .study_specs import training
-
     tr = training(snap.spec)
     if tr is None:
         raise RuntimeError("the study needs no DFSM fit")
@@ -171,8 +171,6 @@ def _fit(ctx: Context, study_id: int, snap: _Snapshot, env: dict) -> dict:
 def _store_model(ctx: Context, model) -> str:
     import hashlib
 
-    from service.store.artifacts import ArtifactStore
-
     store = ctx.artifacts.ensure()
     with tempfile.TemporaryDirectory(dir=store.root / store.STAGING) as tmp:
         path = model.save(os.path.join(tmp, "model.dfsm.npz"))
@@ -195,8 +193,6 @@ def _jsonable_report(report: Optional[Mapping]) -> dict:
 def _record_model(s: Session, study_id: int, snap: _Snapshot, model: Mapping,
                   report: Optional[Mapping] = None) -> None:
     """A ``dfsm_models`` row for the fitted model, linked from the study."""
-    from .study_specs import training
-
     tr = training(snap.spec)
     row = repo.create_model(s, snap.team_id, f"{snap.name} (fitted by study {study_id})",
                             {"training": {"point": tr.point, "points": [dict(p) for p in tr.points],

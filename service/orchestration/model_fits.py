@@ -39,6 +39,8 @@ from service.store.models import DFSMModel, ModelStatus
 from service.store.session import session_scope
 
 from .context import _fault, _Heartbeat, public_reason
+from service.store.artifacts import ArtifactStore
+from service.orchestration.models import parse_fit_spec
 
 __all__ = ["run_model_fit", "sweep_models", "store_model_file", "MODEL_KIND", "MODEL_EXT"]
 
@@ -50,8 +52,6 @@ MODEL_KIND, MODEL_EXT = "models", ".dfsm.npz"
 
 def store_model_file(store: Any, model: Any) -> str:
     """Save ``model`` into staging and store it content-addressed; its relative artifact path."""
-    from service.store.artifacts import ArtifactStore
-
     store = store.ensure()
     with tempfile.TemporaryDirectory(dir=store.root / store.STAGING) as tmp:
         path = model.save(os.path.join(tmp, "model" + MODEL_EXT))
@@ -85,7 +85,6 @@ def _read_training(ctx: Any, files: list) -> list:
 
 def _fit(ctx: Any, model_id: int, spec: dict) -> dict:
     from dfsm_core.identify import fit_dfsm
-    from service.orchestration.models import parse_fit_spec
 
     files = list(spec.get("files") or [])
     if not files:

@@ -13,6 +13,7 @@ from .dispatch import RecordingDispatcher
 from .drivers import Driver
 from .plans import Plan
 from .context import _cas_claim, _same_point
+from .drivers import SingleFidelityDriver
 
 def _persist(ctx: Context, s: Session, study_id: int, snap: _Snapshot, env: dict, changed: bool,
              driver: Optional[Driver], plan: Plan, progress: dict) -> None:
@@ -61,8 +62,6 @@ def _iteration_values(driver: Driver, problem, rec) -> dict:
     import json
 
     import numpy as np
-
-    from .drivers import SingleFidelityDriver
 
     def summary(metrics) -> Optional[dict]:
         if not metrics:

@@ -90,6 +90,8 @@ from .context import (
 )
 from .hf_publish import _close_hf_requests, _hf_room, _publish_hf_requests, open_hf_requests
 from .persist import _handoff_lofi, _persist
+from .study_specs import training
+from .drivers import SingleFidelityDriver
 
 __all__ = ["advance"]
 
@@ -166,8 +168,6 @@ def _create_rows(s: Session, plan: Plan, team_id: int, study_id: int, point: Map
 
 def _step(ctx: Context, study_id: int, token: str, snap: _Snapshot, redispatch: bool,
           out: RecordingDispatcher) -> str:
-    from .study_specs import training
-
     env = _envelope(snap.state)
     spec = snap.spec
     if spec.get("kind") == "ccd":
@@ -334,8 +334,6 @@ def baseline_of(env: Mapping[str, Any], driver: Driver, plan: Plan, optimum: Map
     from dfsm_core.optimize.problem import make_result
 
     import json
-
-    from .drivers import SingleFidelityDriver
 
     b = env.get("baseline")
     if b is None and isinstance(driver, SingleFidelityDriver):

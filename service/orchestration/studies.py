@@ -29,6 +29,8 @@ from service.orchestration.study_specs import SUPPORTED_KINDS, normalize_spec
 
 from ..store import repository as repo
 from ..store.models import EvalState, Evaluation, Study, StudyStatus
+from ..store.models import Study
+from ..store.models import HFRequest, Iteration, ParetoPoint
 
 __all__ = ["submit_study", "cancel_study", "resume_study", "study_rows", "kick",
            "NoOptimum", "get_optimum", "public_status", "delete_study"]
@@ -126,8 +128,6 @@ def held_studies(session: Any, team_id: int, limit: int = 1) -> list[int]:
     running studies, ``DFSM_TEAM_MAX_RUNNING``; their control step admits them when there is room)."""
     from sqlalchemy import select
 
-    from ..store.models import Study
-
     return list(session.scalars(select(Study.id).where(Study.team_id == team_id, Study.status == "queued",
                                                        Study.started_at.is_(None)).order_by(Study.id).limit(limit)))
 
@@ -176,8 +176,6 @@ def delete_study(session: Session, team_id: int, study_id: int) -> None:
         The study is queued or running (cancel it first).
     """
     from sqlalchemy import delete
-
-    from ..store.models import HFRequest, Iteration, ParetoPoint
 
     study = repo.get_study(session, study_id, team_id=team_id, with_state=False)
     if study.status not in (StudyStatus.DONE.value, StudyStatus.FAILED.value, StudyStatus.CANCELLED.value):

@@ -24,6 +24,8 @@ from ..deps import IdPath
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import finite_or_none
 from .studies import BearerCredentials, current_team
+from service.store.series import load_series
+from service.orchestration.study_specs import plan_from_spec
 
 __all__ = ["router", "psd_of"]
 
@@ -64,8 +66,6 @@ def psd_of(time: np.ndarray, data: dict, names: list[str], transient: float) -> 
 
 
 def _evaluation_series(request: Request, session: Session, team: Team, evaluation_id: int):
-    from service.store.series import load_series
-
     store = request.app.state.artifacts
     row = repo.get_evaluation(session, evaluation_id, team_id=team.id)
     rel = (row.artifacts or {}).get("timeseries")
@@ -125,8 +125,6 @@ async def read_dfsm_replay(evaluation_id: IdPath, request: Request, credentials:
     state = request.app.state
 
     def work():
-        from service.orchestration.study_specs import plan_from_spec
-
         session = state.read_sessions()
         try:
             team = current_team(credentials, session, state.settings, request)

@@ -19,6 +19,7 @@ from ..store.models import Team
 from ..schemas.common import ErrorPublic
 from ..schemas.studies import EvaluationPublic, EvaluationsPublic, TimeSeriesPublic, finite_or_none
 from .studies import BearerCredentials, ReadPage, team_read
+from service.store.series import load_series, series_payload
 
 __all__ = ["router"]
 
@@ -61,8 +62,6 @@ async def read_timeseries(evaluation_id: IdPath, request: Request, credentials: 
                           every: Annotated[int, Query(ge=1, le=10000, description="Every n-th sample.")] = 1,
                           ) -> TimeSeriesPublic:
     """The time series an HF evaluation stored (canonical signals, SI units)."""
-    from service.store.series import load_series, series_payload
-
     store = request.app.state.artifacts
 
     def read(session: Session, team: Team) -> TimeSeriesPublic:

@@ -30,6 +30,8 @@ from ..deps import ArtifactsDep, CurrentTeam, IdPath, INT32_MAX, PaginationDep, 
 from ..schemas.common import ErrorPublic
 from ..schemas.models import ModelCreate, ModelDetailPublic, ModelPublic, ModelsPublic
 from .studies import get_dispatcher
+from service.orchestration.model_fits import MODEL_EXT, MODEL_KIND
+from ..uploads import UploadError, parse_upload
 
 __all__ = ["router"]
 
@@ -73,7 +75,6 @@ def create_model(body: ModelCreate, team: CurrentTeam, session: SessionDep, disp
 def _store_upload(session, store, team_id: int, staged, name: str):
     """Check an uploaded ``.dfsm.npz`` by loading it, store it content-addressed, record it ``done``."""
     from dfsm_core.dfsm import DFSM
-    from service.orchestration.model_fits import MODEL_EXT, MODEL_KIND
 
     if not staged.filename.endswith(".npz"):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
@@ -106,8 +107,6 @@ async def upload_model(request: Request, team: CurrentTeam, session: SessionDep,
                        settings: SettingsDep) -> ModelDetailPublic:
     """Store a DFSM fitted elsewhere (``dfsm fit -o m.dfsm.npz``): it is checked by loading it and
     recorded ``done`` with its fit report; studies use it with ``dfsm: {model_id: N}``."""
-    from ..uploads import UploadError, parse_upload
-
     with store.staging() as folder:
         try:
             parsed = await parse_upload(request, folder, settings.max_upload_bytes)

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .common import INT32_MAX, ORMModel
 from .studies import finite_or_none
+from ..orchestration.models import public_fields
 
 __all__ = ["ModelCreate", "ModelPublic", "ModelDetailPublic", "ModelsPublic"]
 
@@ -63,8 +64,6 @@ class ModelPublic(ORMModel):
 
     @classmethod
     def of(cls, row: Any, **extra: Any) -> "ModelPublic":
-        from ..orchestration.models import public_fields
-
         return cls.model_validate({**public_fields(row), **extra})
 
 
@@ -81,8 +80,6 @@ class ModelDetailPublic(ModelPublic):
 
     @classmethod
     def of(cls, row: Any, **extra: Any) -> "ModelDetailPublic":
-        from ..orchestration.models import public_fields
-
         return cls.model_validate({**public_fields(row), "fit_report": row.fit_report, **extra})
 
 

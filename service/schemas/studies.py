@@ -23,6 +23,7 @@ from dfsm_core.study_spec import public_spec, study_json_schema
 from dfsm_core.units import UNITS_DOC
 
 from .common import ORMModel
+from ..orchestration.studies import public_status
 
 __all__ = [
     "StudyCreate", "StudyPublic", "StudiesPublic", "IterationPublic", "IterationsPublic", "EvaluationPublic",
@@ -102,8 +103,6 @@ class StudyPublic(ORMModel):
 
     @model_validator(mode="after")
     def _shown_status(self) -> "StudyPublic":
-        from ..orchestration.studies import public_status
-
         self.status = public_status(self.status, self.progress)
         return self
 

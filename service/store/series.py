@@ -15,6 +15,7 @@ import tempfile
 from typing import Any
 
 import numpy as np
+from service.store.artifacts import ArtifactStore
 
 __all__ = ["store_series", "load_series", "series_payload"]
 
@@ -37,8 +38,6 @@ def _jsonable(v: Any) -> Any:
 
 def store_series(store, ts) -> str:
     """Write ``ts`` (a :class:`~dfsm_core.timeseries.TimeSeries`) to the artifact store; its relative path."""
-    from service.store.artifacts import ArtifactStore
-
     buf = io.BytesIO()
     meta = json.dumps({"source": ts.source, "meta": _jsonable(ts.meta)}, sort_keys=True, allow_nan=True)
     arrays = {"time": np.asarray(ts.time, dtype=float)}
