@@ -36,7 +36,7 @@ from .store import repository as repo
 from .store.models import EvalState, Evaluation, HFRequest, HFRequestStatus, Study
 from .schemas.hf_requests import HFRequestCasePublic, HFRequestPublic, HFRequestUploadPublic
 from .uploads import ParsedUpload, UploadError
-from service.orchestration.plans import PlanCache
+from service.orchestration.plan_cache import PlanCache
 from service.orchestration.hf_publish import studies_ready
 from service.store.series import store_series
 from .store.artifacts import ArtifactStore as _AS

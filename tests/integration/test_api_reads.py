@@ -224,7 +224,7 @@ def test_more_simultaneous_submits_than_pool_connections_all_succeed(backend, db
     import httpx
 
     from service.app import create_app
-    from workers.dispatch import RecordingDispatcher
+    from service.orchestration.dispatch import RecordingDispatcher
 
     from .test_studies_api import TINY
 

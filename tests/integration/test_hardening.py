@@ -304,7 +304,7 @@ def test_a_team_runs_at_most_its_limit_of_studies_at_once(sessions, make_team, t
     from service.store import repository as repo
     from service.store.models import Study
     from service.store.worker_settings import WorkerSettings
-    from workers.dispatch import RecordingDispatcher
+    from service.orchestration.dispatch import RecordingDispatcher
     from service.orchestration.context import Context
     from service.orchestration.runner import advance
 
@@ -335,7 +335,7 @@ def test_the_sweeper_removes_the_work_folders_of_killed_hf_tasks(sessions, tmp_p
 
     from service.store.artifacts import ArtifactStore
     from service.store.worker_settings import WorkerSettings
-    from workers.dispatch import RecordingDispatcher
+    from service.orchestration.dispatch import RecordingDispatcher
     from service.orchestration.context import Context
     from service.orchestration.sweeper import sweep_staging
 

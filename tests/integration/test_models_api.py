@@ -18,7 +18,7 @@ from service.store import repository as repo
 from service.store.models import DFSMModel
 from service.store.session import session_scope
 from service.store.worker_settings import WorkerSettings
-from workers.dispatch import RecordingDispatcher
+from service.orchestration.dispatch import RecordingDispatcher
 from service.orchestration.model_fits import run_model_fit, sweep_models
 from service.orchestration.context import Context
 

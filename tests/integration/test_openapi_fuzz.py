@@ -21,7 +21,7 @@ import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.specs.openapi import checks as oa
 
-from workers.dispatch import RecordingDispatcher
+from service.orchestration.dispatch import RecordingDispatcher
 
 from .test_models_api import upload_csv
 
