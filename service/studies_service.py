@@ -120,6 +120,14 @@ def cancel_study(session: Session, team_id: int, study_id: int) -> Study:
     return repo.request_cancel(session, team_id, study_id)
 
 
+def purge_cancelled(dispatcher: Any, session: Session, study_id: int) -> dict:
+    """Take a cancelled study's queued messages out of the broker (after the cancel's commit;
+    :func:`workers.dispatch.purge_cancelled`); the caller commits."""
+    from workers.dispatch import purge_cancelled as purge
+
+    return purge(dispatcher, session, study_id)
+
+
 def held_studies(session: Any, team_id: int, limit: int = 1) -> list[int]:
     """The team's oldest queued studies that never started (held back by the team's limit of
     running studies, ``DFSM_TEAM_MAX_RUNNING``; their control step admits them when there is room)."""

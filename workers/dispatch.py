@@ -30,11 +30,12 @@ hangs it). :class:`workers.executor.InProcessExecutor` runs the same functions i
 from __future__ import annotations
 
 import logging
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Callable, Optional, Protocol, Sequence, runtime_checkable
 
 from .config import CONTROL, HIFI, LOFI
 
-__all__ = ["Dispatcher", "CeleryDispatcher", "RecordingDispatcher", "send_once", "taken", "marker_key"]
+__all__ = ["Dispatcher", "CeleryDispatcher", "RecordingDispatcher", "send_once", "taken", "marker_key",
+           "purge_cancelled"]
 
 logger = logging.getLogger(__name__)
 
@@ -108,6 +109,64 @@ class CeleryDispatcher:
             r = self._redis_client = redis.Redis.from_url(url, socket_timeout=5, socket_connect_timeout=5)
         return r
 
+    def purge_study(self, study_id: int, keep: Optional[Callable[[str, tuple], bool]] = None) -> dict:
+        """Take the queued messages of study ``study_id`` out of the broker (a cancelled study).
+
+        Every ``dfsm.advance``, ``dfsm.lofi`` and ``dfsm.hifi`` message of the study still waiting
+        in a queue (a Redis list, every priority step) is removed (``LREM`` of that exact message,
+        so one a worker takes at the same moment is either removed or taken, never both), its
+        ``send_once`` marker with it; those a worker already holds (reserved, in the transport's
+        ``unacked`` hash) are revoked by task id (``control.revoke``: the worker drops them
+        instead of running them). ``keep(task, args)`` True leaves a message alone (an HF row
+        that another study waits on). Without a Redis broker nothing is done. Returns
+        ``{"removed": [(task, args), ...], "revoked": [(task, args), ...]}``.
+        """
+        out: dict = {"removed": [], "revoked": []}
+        r = self._redis()
+        if r is None:
+            return out
+        import json
+
+        from .config import QUEUES
+
+        sid = int(study_id)
+        prefix = str((self.app.conf.broker_transport_options or {}).get("global_keyprefix") or "")
+
+        def mine(raw) -> Optional[tuple[str, tuple, str]]:
+            try:
+                message = json.loads(raw)
+                task, args = _task_and_args(message)
+            except Exception:  # noqa: BLE001 - not a Celery message of ours
+                return None
+            where = _STUDY_ARG.get(task)
+            if where is None or len(args) <= where or args[where] != sid:
+                return None
+            if keep is not None and keep(task, args):
+                return None
+            return task, args, str((message.get("headers") or {}).get("id") or "")
+
+        for queue in QUEUES:
+            for key in [prefix + queue] + [f"{prefix}{queue}\x06\x16{p}" for p in (3, 6, 9)]:
+                for raw in r.lrange(key, 0, -1):
+                    hit = mine(raw)
+                    if hit is not None and r.lrem(key, 1, raw):
+                        out["removed"].append(hit[:2])
+                        task, args = hit[:2]
+                        r.delete(marker_key(task.split(".", 1)[1], *args[:2]))
+        revoke = []
+        for raw in r.hvals(prefix + "unacked"):
+            try:
+                payload = json.loads(raw)[0]
+            except Exception:  # noqa: BLE001
+                continue
+            hit = mine(json.dumps(payload))
+            if hit is not None and hit[2]:
+                revoke.append(hit[2])
+                out["revoked"].append(hit[:2])
+        if revoke:
+            self.app.control.revoke(revoke)
+        return out
+
     def send_once(self, name: str, *args) -> bool:
         """Send ``name(*args)`` unless a copy sent this way is still queued; True if sent."""
         r = self._redis()
@@ -123,6 +182,61 @@ class CeleryDispatcher:
                 logger.warning("could not check the queued marker of %s%s", name, args, exc_info=True)
         getattr(self, name)(*args)
         return True
+
+
+#: Which argument of a task is the study id (the tasks purged when a study is cancelled).
+_STUDY_ARG = {"dfsm.advance": 0, "dfsm.lofi": 0, "dfsm.hifi": 1}
+
+
+def _task_and_args(message: dict) -> tuple[str, tuple]:
+    """The task name and positional arguments of a Celery message (protocol 2, JSON, as the
+    Redis transport stores it: the body base64-encoded)."""
+    import base64
+    import json
+
+    name = str((message.get("headers") or {}).get("task") or "")
+    body = message.get("body") or ""
+    if (message.get("properties") or {}).get("body_encoding") == "base64":
+        body = base64.b64decode(body)
+    decoded = json.loads(body)
+    args = decoded[0] if isinstance(decoded, list) else decoded.get("args", ())
+    return name, tuple(args)
+
+
+def purge_cancelled(dispatcher, session, study_id: int) -> dict:
+    """After a study's cancellation was committed: take its queued messages out of the broker
+    (:meth:`CeleryDispatcher.purge_study`; other dispatchers have nothing to purge) and mark its
+    purged HF rows not queued (they no longer count against the team's queued-HF limit, and a
+    later study that wants them sends them again). An HF message whose row another study waits
+    on stays. The caller commits. Broker trouble is logged, never raised: the remaining
+    messages are skipped when a worker takes them."""
+    purge = getattr(dispatcher, "purge_study", None)
+    if purge is None:
+        return {"removed": [], "revoked": []}
+    from sqlalchemy import select, update
+
+    from service.db.models import Evaluation, Study
+
+    from .runner import _studies_waiting_on
+
+    team_id = session.scalar(select(Study.team_id).where(Study.id == int(study_id)))
+
+    def keep(task: str, args: tuple) -> bool:
+        return task == "dfsm.hifi" and bool(_studies_waiting_on(session, int(args[0]), team_id))
+
+    try:
+        out = purge(int(study_id), keep=keep)
+    except Exception:  # noqa: BLE001 - see the docstring
+        logger.warning("study %s: could not purge its queued messages", study_id, exc_info=True)
+        return {"removed": [], "revoked": []}
+    rows = sorted({int(args[0]) for task, args in out["removed"] + out["revoked"] if task == "dfsm.hifi"})
+    if rows:
+        session.execute(update(Evaluation).where(Evaluation.id.in_(rows), Evaluation.state == "pending")
+                        .values(queued_at=None).execution_options(synchronize_session=False))
+    if out["removed"] or out["revoked"]:
+        logger.info("study %s cancelled: %d queued message(s) removed, %d reserved one(s) revoked", study_id,
+                    len(out["removed"]), len(out["revoked"]))
+    return out
 
 
 def marker_key(name: str, *args) -> str:

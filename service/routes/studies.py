@@ -182,12 +182,16 @@ async def read_study(study_id: IdPath, request: Request, credentials: BearerCred
 
 @router.post("/{study_id}/cancel", response_model=StudyPublic, responses=_NOT_FOUND)
 def cancel_study(study_id: IdPath, team: CurrentTeam, session: SessionDep, dispatcher: DispatcherDep) -> StudyPublic:
-    """Cancel a study: nothing new starts, and its running LF/HF work stops within a few seconds
-    (the workers poll for it; a running HF row goes back to pending). A finished study keeps its
+    """Cancel a study: nothing new starts, its queued work is taken out of the queues, and its
+    running LF/HF work stops within a few seconds (the workers poll for it; a running HF row goes
+    back to pending). A finished study keeps its
     status. A study of the team held back by the team's limit of running studies may start."""
     study = svc.cancel_study(session, team.id, study_id)
     session.commit()
     public = StudyPublic.model_validate(study)
+    if public.status == "cancelled":  # nothing of it stays queued (a finished study has nothing queued)
+        svc.purge_cancelled(dispatcher, session, study_id)
+        session.commit()
     for sid in svc.held_studies(session, team.id):
         svc.kick(dispatcher, sid)
     return public

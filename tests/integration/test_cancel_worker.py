@@ -3,8 +3,9 @@
 A single-fidelity HF study whose first HF simulation takes about a minute on this machine
 (a 1800 s load case of the reference backend) is cancelled while that simulation runs: the
 task must stop within a few seconds (the cooperative check in the simulation loop, polled every
-0.5 s here), the row goes back to ``pending`` (not failed: a later study may want it), nothing
-of the study stays in the queues, the sweeper sends no second copy of a still-queued message,
+0.5 s here), the row goes back to ``pending`` (not failed: a later study may want it), the
+study's two HF tasks still waiting in the queue are removed from it by the cancel (the worker
+never receives them), nothing of the study stays in the queues, the sweeper sends no second copy of a still-queued message,
 and the worker is free for the next study at once.
 
 The fixtures (fresh PostgreSQL database, Redis key prefix, worker subprocesses, the API on the
@@ -24,8 +25,9 @@ from service.db.session import session_scope
 from .test_studies_api import TINY
 from .test_worker import REDIS_URL, api, new_team, poll, redis_prefix, stack, submit, workers  # noqa: F401
 
+#: Three load cases: the solo worker runs one HF task while the other two wait in the hifi queue.
 LONG_HF = {**copy.deepcopy(TINY), "name": "long_hf", "fidelity": "high",
-           "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 1800, "transient": 30},
+           "load_cases": {"mean_winds": [12, 14, 16], "seeds": 1, "duration": 1800, "transient": 30},
            "optimizer": {"single": {"max_evals": 3}}}
 
 
@@ -47,9 +49,22 @@ def test_a_cancelled_studys_running_hf_task_stops(stack, api, workers, redis_pre
     sid = submit(api, h, LONG_HF)
     row = _running_row(stack, team_id)
     time.sleep(2.0)  # well inside the simulation (about a minute long)
+    q = redis.Redis.from_url(REDIS_URL)
+    hifi = f"{redis_prefix}hifi"
+    assert q.llen(hifi) == 2, "the other two HF tasks wait in the queue"
+    with session_scope(stack["sessions"]) as s:
+        waiting = [e.id for e in s.scalars(select(Evaluation).where(Evaluation.team_id == team_id,
+                                                                    Evaluation.state == "pending"))]
+        assert len(waiting) == 2 and all(s.get(Evaluation, e).queued_at is not None for e in waiting)
     r = api.post(f"/v1/studies/{sid}/cancel", headers=h)
     assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
     t_cancel = time.monotonic()
+    # the queued tasks are taken out of the queue by the cancel itself (not skipped when a worker
+    # gets to them): gone while the running one still runs, never received by the worker
+    assert q.llen(hifi) == 0, "the cancel left the study's queued HF tasks in the queue"
+    with session_scope(stack["sessions"]) as s:
+        assert [s.get(Evaluation, e).queued_at for e in waiting] == [None, None], \
+            "purged rows no longer count as queued (the team's queued-HF limit)"
     deadline = t_cancel + 10.0
     while True:
         with session_scope(stack["sessions"]) as s:
@@ -72,10 +87,11 @@ def test_a_cancelled_studys_running_hf_task_stops(stack, api, workers, redis_pre
         time.sleep(0.1)
 
     # nothing of it stays queued, and the sweeper (every second here) sends no copies
-    r = redis.Redis.from_url(REDIS_URL)
     time.sleep(3.0)
-    for q in ("control", "lofi", "hifi"):
-        assert r.llen(f"{redis_prefix}{q}") == 0, f"messages left in the {q} queue"
+    for name in ("control", "lofi", "hifi"):
+        assert q.llen(f"{redis_prefix}{name}") == 0, f"messages left in the {name} queue"
+    received = [line for line in w.log.read_text().splitlines() if "dfsm.hifi[" in line and "received" in line]
+    assert len(received) == 1, received  # the running one only: the two purged never reached the worker
 
     # the worker is free at once: a short study of another team runs to the end
     other_id, h2 = new_team(stack, "after-cancel")
