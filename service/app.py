@@ -35,7 +35,7 @@ from .artifacts import ArtifactStore
 from .config import Settings, get_settings
 from .db.schema import check_schema
 from .db.session import make_engine, make_read_session_factory, make_session_factory
-from .deps import Database
+from .deps import Database, KeyCache
 from .problems import BodyLimit, CatchAll, install_problem_handlers, problem_openapi
 from .routes import datasets, evaluations, health, hf_requests, studies, teams
 from .routes import models as models_routes
@@ -89,6 +89,21 @@ def _freeze_heap() -> None:
 
     gc.collect()
     gc.freeze()
+
+
+def _shorter_gil_turns(ms: float) -> None:
+    """Set the interpreter's switch interval to ``ms`` milliseconds (``DFSM_GIL_SWITCH_MS``).
+
+    A read route's database work runs in a worker thread; each time that thread comes back
+    from a query it needs the GIL, and when another thread holds it (the event loop parsing
+    requests, a submit validating its spec in another worker thread) it waits until the holder
+    blocks or its switch interval ends: Python's default of 5 ms per hand-off, two or three
+    hand-offs per poll, is the size of the poll latency tail measured under load. Shorter turns
+    cost a little throughput on CPU-bound threads, of which an API process has few.
+    """
+    import sys
+
+    sys.setswitchinterval(float(ms) / 1000.0)
 
 
 class _ServerTiming:
@@ -167,6 +182,8 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     _preload_request_imports(settings)
     if settings.gc_freeze and settings.env != "test":
         _freeze_heap()
+    if settings.gil_switch_ms > 0 and settings.env != "test":
+        _shorter_gil_turns(settings.gil_switch_ms)
     engine = make_engine(settings.database_url, **settings.engine_options())
     try:
         check_schema(engine)
@@ -194,6 +211,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     app.state.settings = settings
     app.state.db = Database(engine=engine, sessions=make_session_factory(engine))
     app.state.read_sessions = make_read_session_factory(engine)  # the GET routes' (autocommit)
+    app.state.key_cache = KeyCache(settings.key_cache_s) if settings.key_cache_s > 0 else None
     app.state.artifacts = store
     install_problem_handlers(app)
     for module in (health, teams, datasets, studies, evaluations, hf_requests):

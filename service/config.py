@@ -29,6 +29,13 @@ DFSM_GC_FREEZE            ``true``                             freeze the heap o
                                                                latency tail; not in ``test``)
 DFSM_SERVER_TIMING        ``false``                            add ``Server-Timing: app;dur=ms``
                                                                to every answer (benchmarks.api)
+DFSM_KEY_CACHE_S          ``2``                                seconds an API process remembers
+                                                               a key's team (a key revoked via
+                                                               another process: refused that late)
+DFSM_GIL_SWITCH_MS        ``1``                                thread switch interval of an API
+                                                               process (Python's default: 5 ms)
+DFSM_DB_PING_IDLE_S       ``10``                               ping a pooled connection idle that
+                                                               long before use (0: at every use)
 DFSM_DB_POOL_SIZE         ``10``                               PostgreSQL connections an API
                                                                process keeps open
 DFSM_DB_MAX_OVERFLOW      ``30``                               extra connections it may open
@@ -132,6 +139,17 @@ class Settings(BaseSettings):
                                               "full garbage collections then skip the libraries' objects.")
     server_timing: bool = Field(False, description="Add a Server-Timing header (time in the app) to every "
                                                    "answer (benchmarks.api).")
+    key_cache_s: float = Field(2.0, ge=0, le=60, description="Seconds an API process remembers the team of an API "
+                                                         "key that authenticated (one database round trip less per "
+                                                         "request); a key revoked through another API process is "
+                                                         "refused at most this late. 0: look every key up.")
+    gil_switch_ms: float = Field(1.0, ge=0, le=100, description="The interpreter's thread switch interval in an API "
+                                                             "process [ms] (sys.setswitchinterval; Python's default is "
+                                                             "5): how long a thread back from the database may wait "
+                                                             "for the GIL held by another. 0: Python's default.")
+    db_ping_idle_s: float = Field(10.0, ge=0, description="A pooled PostgreSQL connection idle longer than this is "
+                                                          "pinged (SELECT 1) before an API request uses it, and "
+                                                          "replaced if dead; 0: ping at every checkout.")
     db_pool_size: int = Field(10, ge=1, description="PostgreSQL connections an API process keeps in its pool.")
     db_max_overflow: int = Field(30, ge=0, description="Connections beyond the pool opened under a burst, closed "
                                                        "when returned.")
@@ -199,7 +217,8 @@ class Settings(BaseSettings):
         the pool size for PostgreSQL, nothing for SQLite."""
         if self.is_sqlite:
             return {}
-        return {"pool_size": self.db_pool_size, "max_overflow": self.db_max_overflow}
+        return {"pool_size": self.db_pool_size, "max_overflow": self.db_max_overflow,
+                "ping_idle_s": self.db_ping_idle_s}
 
     def spec_roots(self) -> list[Path]:
         """The allow-listed folders of :attr:`spec_file_roots`."""

@@ -24,6 +24,7 @@ from .schemas.common import INT32_MAX
 
 __all__ = [
     "Database",
+    "KeyCache",
     "Pagination",
     "get_settings_dep",
     "get_database",
@@ -105,10 +106,70 @@ def current_team(
             if team is not None:
                 return team
         raise _unauthorized()
+    key = credentials.credentials.strip()
+    cache = getattr(request.app.state, "key_cache", None) if request is not None else None
+    if cache is not None:
+        team = cache.get(key, session)
+        if team is not None:
+            return team
     try:
-        return repo.authenticate_key(session, credentials.credentials.strip(), settings.pepper())
+        team = repo.authenticate_key(session, key, settings.pepper())
     except repo.InvalidKey:
         raise _unauthorized() from None
+    if cache is not None:
+        cache.put(key, team)
+    return team
+
+
+class KeyCache:
+    """Which team an API key belongs to, remembered for ``ttl`` seconds by one API process
+    (``DFSM_KEY_CACHE_S``): a poll then needs no key lookup, one database round trip fewer.
+
+    Only keys that authenticated are remembered (an unknown key is looked up every time), by
+    their SHA-256 (the key itself is not kept), at most ``max_entries`` at once. The team is
+    kept as a detached snapshot and merged into each request's session without a query
+    (:meth:`Session.merge` with ``load=False``), so no two requests share an instance.
+    Revoking a key over the API forgets every remembered key of that process at once
+    (:meth:`clear`); another API process, or ``dfsm key revoke`` from the command line, is
+    heeded within ``ttl`` seconds.
+    """
+
+    def __init__(self, ttl: float, max_entries: int = 10_000) -> None:
+        import threading
+
+        self.ttl, self.max_entries = float(ttl), int(max_entries)
+        self._entries: dict[bytes, tuple[float, Team]] = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _digest(key: str) -> bytes:
+        import hashlib
+
+        return hashlib.sha256(key.encode("utf-8", "surrogatepass")).digest()
+
+    def get(self, key: str, session: Session) -> Optional[Team]:
+        import time
+
+        entry = self._entries.get(self._digest(key))
+        if entry is None or entry[0] < time.monotonic():
+            return None
+        return session.merge(entry[1], load=False)
+
+    def put(self, key: str, team: Team) -> None:
+        import time
+
+        from sqlalchemy.orm import make_transient_to_detached
+
+        snapshot = Team(id=team.id, name=team.name, created_at=team.created_at)
+        make_transient_to_detached(snapshot)
+        with self._lock:
+            if len(self._entries) >= self.max_entries:
+                self._entries.clear()
+            self._entries[self._digest(key)] = (time.monotonic() + self.ttl, snapshot)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
 
 
 @dataclass(frozen=True)

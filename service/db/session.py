@@ -5,7 +5,8 @@ WAL journal (readers do not block the writer), ``synchronous=NORMAL`` and a 30 s
 timeout (a second writer waits for the first instead of failing). The sqlite3 driver's
 default transaction handling is kept (a transaction begins at the first write), so a
 conditional ``UPDATE`` is the first statement of its transaction and waits for, then sees,
-any concurrent writer's commit. PostgreSQL engines use psycopg 3 and ``pool_pre_ping``.
+any concurrent writer's commit. PostgreSQL engines use psycopg 3 and ``pool_pre_ping``, or, with ``ping_idle_s`` (the API's
+engine, ``DFSM_DB_PING_IDLE_S``), ping only connections that sat idle that long.
 
 Sessions never expire objects on commit (API responses are built after the commit).
 :func:`make_read_session_factory` gives sessions for read-only work (the API's GET routes)
@@ -78,8 +79,43 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         engine = create_engine(u, connect_args=connect_args, **kwargs)
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
-    kwargs.setdefault("pool_pre_ping", True)
-    return create_engine(u, **kwargs)
+    ping_idle_s = kwargs.pop("ping_idle_s", None)
+    if ping_idle_s is None or float(ping_idle_s) <= 0:
+        kwargs.setdefault("pool_pre_ping", True)
+        return create_engine(u, **kwargs)
+    engine = create_engine(u, **kwargs)
+    _ping_when_idle(engine, float(ping_idle_s))
+    return engine
+
+
+def _ping_when_idle(engine: Engine, idle_s: float) -> None:
+    """Ping a pooled connection at checkout only when it was idle more than ``idle_s`` seconds.
+
+    ``pool_pre_ping`` costs a ``SELECT 1`` round trip at every checkout: for an API poll, one
+    of its two or three round trips. A connection in steady use has just proved itself; one
+    that sat in the pool may have been closed by the server (restart, idle timeout) and is
+    pinged first. A dead one raises :class:`~sqlalchemy.exc.DisconnectionError`, on which the
+    pool discards it and checks out another (SQLAlchemy's "pessimistic disconnect handling"
+    with a custom check). A server restart may still fail the first request on a connection
+    used within ``idle_s``: SQLAlchemy then sees the disconnect and replaces the whole pool.
+    """
+    import time
+
+    from sqlalchemy import exc
+
+    @event.listens_for(engine, "checkin")
+    def _returned(dbapi_connection: Any, connection_record: Any) -> None:
+        connection_record.info["dfsm_idle_since"] = time.monotonic()
+
+    @event.listens_for(engine, "checkout")
+    def _checked_out(dbapi_connection: Any, connection_record: Any, connection_proxy: Any) -> None:
+        since = connection_record.info.get("dfsm_idle_since")
+        if since is None or time.monotonic() - since <= idle_s:
+            return  # new (just connected) or recently used
+        try:
+            engine.dialect.do_ping(dbapi_connection)
+        except Exception as e:  # noqa: BLE001 - any failure: use another connection
+            raise exc.DisconnectionError(f"pooled connection idle {time.monotonic() - since:.0f} s is dead") from e
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

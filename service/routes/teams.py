@@ -2,7 +2,7 @@
 ``dfsm team create`` command, not over HTTP."""
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Request, status
 
 from ..db import repository as repo
 from ..deps import CurrentTeam, IdPath, INT32_MAX, SessionDep, SettingsDep
@@ -34,8 +34,12 @@ def create_my_key(body: ApiKeyCreate, team: CurrentTeam, session: SessionDep, se
 
 
 @router.delete("/me/keys/{key_id}", response_model=ApiKeyPublic, responses={404: {"model": ErrorPublic}})
-def revoke_my_key(key_id: IdPath, team: CurrentTeam, session: SessionDep) -> ApiKeyPublic:
-    """Revoke one of the team's keys (404 `API key not found` for another team's key)."""
+def revoke_my_key(key_id: IdPath, team: CurrentTeam, session: SessionDep, request: Request) -> ApiKeyPublic:
+    """Revoke one of the team's keys (404 `API key not found` for another team's key). Refused
+    at once by this API process; by the others within ``DFSM_KEY_CACHE_S`` seconds."""
     row = repo.revoke_api_key(session, team.id, key_id)
     session.commit()
+    cache = getattr(request.app.state, "key_cache", None)
+    if cache is not None:
+        cache.clear()
     return ApiKeyPublic.model_validate(row)

@@ -111,9 +111,10 @@ def test_page_counts_are_exact_with_or_without_a_count_query(client, make_team):
     assert client.get("/v1/evaluations?offset=3", headers=team.headers).json() == {"data": [], "count": 1}
 
 
-def test_a_poll_runs_three_small_queries(client, make_team):
-    """A study poll and an empty ``?after=`` poll: key, then the study (without its optimizer
-    state) or its id and the new iterations; no COUNT, no BEGIN."""
+def test_a_poll_runs_two_small_queries(client, make_team):
+    """A study poll: the key, then the study (without its optimizer state); an empty ``?after=``
+    poll right after it: the study's id and the new iterations (the key's team is remembered for
+    ``DFSM_KEY_CACHE_S``); no COUNT, no BEGIN."""
     team = make_team("acme")
     sid, _ = _seed(client, team.id)
     engine = client.app.state.db.engine
@@ -125,10 +126,71 @@ def test_a_poll_runs_three_small_queries(client, make_team):
     with _statements(engine) as seen:
         body = client.get(f"/v1/studies/{sid}/iterations?after=5", headers=team.headers).json()
     assert body == {"data": [], "count": 0}
-    assert len(seen) == 3 and not any("count(" in q.lower() for q in seen), seen
+    assert len(seen) == 2 and not any("count(" in q.lower() or "api_keys" in q for q in seen), seen
     # the read sessions are autocommit ones on the app's pool (no BEGIN/ROLLBACK round trips)
     read_bind = client.app.state.read_sessions.kw["bind"]
     assert read_bind.get_execution_options()["isolation_level"] == "AUTOCOMMIT" and read_bind.pool is engine.pool
+
+
+def test_a_key_revoked_elsewhere_is_refused_once_its_cache_entry_expires(settings, make_team, sessions):
+    """The team of a key is remembered ``DFSM_KEY_CACHE_S`` seconds by an API process: a key
+    revoked through another process (here: straight in the database) is refused after that
+    time; an unknown key is never remembered."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    team = make_team("acme")
+    with session_scope(sessions) as s:
+        row, key = repo.create_api_key(s, team.id, TEST_PEPPER.encode(), label="elsewhere")
+    headers = {"Authorization": f"Bearer {key}"}
+    with TestClient(create_app(settings.model_copy(update={"key_cache_s": 0.5}))) as client:
+        assert client.get("/v1/teams/me", headers=headers).json()["name"] == "acme"
+        with session_scope(sessions) as s:
+            repo.revoke_api_key(s, team.id, row.id)
+        t_revoked = time.monotonic()
+        assert client.get("/v1/teams/me", headers=headers).status_code == 200  # still remembered
+        time.sleep(max(0.0, 0.6 - (time.monotonic() - t_revoked)))
+        r = client.get("/v1/teams/me", headers=headers)
+        assert (r.status_code, problem(r)) == (401, UNAUTHORIZED)
+        with _statements(client.app.state.db.engine) as seen:
+            for _ in range(2):
+                assert client.get("/v1/teams/me", headers=headers).status_code == 401
+        assert sum("api_keys" in q for q in seen) == 2, "a refused key is looked up every time"
+    with TestClient(create_app(settings.model_copy(update={"key_cache_s": 0.0}))) as client:
+        assert client.app.state.key_cache is None
+        with _statements(client.app.state.db.engine) as seen:
+            for _ in range(2):
+                assert client.get("/v1/teams/me", headers=team.headers).status_code == 200
+        assert sum("api_keys" in q for q in seen) == 2, "DFSM_KEY_CACHE_S=0 looks every key up"
+
+
+def test_idle_connections_are_pinged_and_dead_ones_replaced(backend, db_url):
+    """``ping_idle_s`` (the API's ``DFSM_DB_PING_IDLE_S``): a pooled connection in steady use is
+    not pinged; one idle longer that the server closed meanwhile is replaced at checkout, and
+    the request on it succeeds."""
+    if backend != "postgresql":
+        pytest.skip("SQLite connections are files: nothing to ping")
+    from sqlalchemy import text
+
+    from service.db.session import make_engine
+
+    engine = make_engine(db_url, pool_size=1, max_overflow=0, ping_idle_s=0.3)
+    admin = make_engine(db_url)
+    try:
+        assert not engine.pool._pre_ping
+        with engine.connect() as c:
+            pid = c.scalar(text("SELECT pg_backend_pid()"))
+        with engine.connect() as c:  # used just now: no ping, same connection
+            assert c.scalar(text("SELECT pg_backend_pid()")) == pid
+        with admin.connect() as a:
+            assert a.scalar(text("SELECT pg_terminate_backend(:p)"), {"p": pid})
+        time.sleep(0.5)
+        with engine.connect() as c:  # idle 0.5 s: pinged, found dead, replaced
+            assert c.scalar(text("SELECT pg_backend_pid()")) != pid
+    finally:
+        engine.dispose()
+        admin.dispose()
 
 
 def test_get_study_without_state_loads_it_on_access(sessions, make_team):
@@ -205,11 +267,12 @@ def test_pool_settings(backend, db_url, tmp_path, monkeypatch):
     if backend == "sqlite":
         assert s.engine_options() == {}
         return
-    assert s.engine_options() == {"pool_size": 7, "max_overflow": 9}
+    assert s.engine_options() == {"pool_size": 7, "max_overflow": 9, "ping_idle_s": 10.0}
     app = create_app(s)
     try:
         pool = app.state.db.engine.pool
         assert (pool.size(), pool._max_overflow) == (7, 9)
+        assert not pool._pre_ping  # only idle connections are pinged (test_idle_connections_are_pinged)
     finally:
         app.state.db.engine.dispose()
 
