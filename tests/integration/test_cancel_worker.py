@@ -14,7 +14,9 @@ same broker) are the ones of :mod:`tests.integration.test_worker`.
 from __future__ import annotations
 
 import copy
+import json
 import time
+from datetime import datetime, timezone
 
 import redis
 from sqlalchemy import select
@@ -132,3 +134,50 @@ def test_the_sweeper_sends_no_second_copy_of_a_queued_message(stack, api, redis_
     finally:
         os.environ.pop("DFSM_REDIS_KEY_PREFIX", None)
         get_worker_settings.cache_clear()
+
+
+def test_cancel_purges_only_the_studys_messages(stack, api, redis_prefix):  # noqa: F811
+    """With no worker consuming: the cancel removes the study's control, lofi and HF messages
+    from Redis, and leaves another study's, and an HF task whose row another study waits on."""
+    from celery import Celery
+
+    from service.db import repository as repo
+    from workers.dispatch import CeleryDispatcher, _task_and_args
+
+    team_id, h = new_team(stack, "purge")
+    with session_scope(stack["sessions"]) as s:
+        a = repo.create_study(s, team_id, "a", "controller", "high", copy.deepcopy(TINY)).id
+        b = repo.create_study(s, team_id, "b", "controller", "high", copy.deepcopy(TINY)).id
+        rows = []
+        for i in range(2):
+            ev, _ = repo.get_or_create_evaluation(s, team_id=team_id, content_key=f"{i}" * 64, fidelity="high",
+                                                  design_point={"omega_pc": 0.18}, load_case={"mean_wind": 14.0 + i},
+                                                  backend="reference", backend_version="1", study_id=a)
+            ev.queued_at = datetime.now(timezone.utc)
+            rows.append(ev.id)
+        st_b = s.get(Study, b)
+        st_b.status, st_b.progress = "awaiting_hf", {"hf_rows": [rows[0]]}  # b waits on the first row
+    d = api.app.state.dispatcher
+    assert isinstance(d, CeleryDispatcher) and isinstance(d.app, Celery)
+    q = redis.Redis.from_url(REDIS_URL)
+    d.advance(a)
+    d.lofi(a, 3)
+    d.hifi(rows[0], a)
+    d.hifi(rows[1], a)
+    d.hifi_fanout(a, rows)  # a chord's header tasks
+    d.advance(b)
+    r = api.post(f"/v1/studies/{a}/cancel", headers=h)
+    assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
+
+    def left(name):
+        return sorted(_task_and_args(json.loads(m)) for m in q.lrange(f"{redis_prefix}{name}", 0, -1))
+
+    assert ("dfsm.advance", (b, False)) in left("control") and not any(args[0] == a for _, args in left("control"))
+    assert not any(args[0] == a for _, args in left("lofi"))
+    assert left("hifi") == sorted([("dfsm.hifi", (rows[0], a, False)), ("dfsm.hifi", (rows[0], a, True))]), \
+        "only the HF tasks of the row study b waits on stay"
+    with session_scope(stack["sessions"]) as s:
+        assert s.get(Evaluation, rows[0]).queued_at is not None and s.get(Evaluation, rows[1]).queued_at is None
+        s.get(Study, b).status = "cancelled"
+    for name in ("control", "hifi"):
+        q.delete(f"{redis_prefix}{name}")
