@@ -22,6 +22,10 @@ sends the message only when no copy of it is still queued. It sets a Redis marke
 sends only if the marker was not there; the task deletes the marker when a worker takes the
 message (:func:`taken`). So a study that waits in a busy queue is not sent again every sweep.
 
+A cancelled study's messages are taken back (:func:`purge_cancelled`, called by the API after
+the cancel's commit): removed from the Redis queues, or revoked by task id when a worker
+already reserved them.
+
 :class:`CeleryDispatcher` sends Celery messages (the fan-out is a chord whose callback is
 ``advance`` with an error callback that advances the study too, so a failed header task never
 hangs it). :class:`workers.executor.InProcessExecutor` runs the same functions in-process
