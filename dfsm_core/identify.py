@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import functools
 import time as _time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
@@ -104,6 +104,27 @@ class FitSpec:
         ``benchmarks.multifidelity`` (shorter runs at 0.05 s) the DFSM's DEL_t at the initial
         point was 23 % high and the multi-fidelity optimum 15 % worse than without it, so it
         is off by default: an option to try and validate, not a setting to trust.
+    emphasis_rows : sequence of str or None
+        Apply ``emphasis`` to these states' rows only, and of them take only the row's own
+        stiffness and damping (the coefficients on the state and its rate) from the weighted
+        fit; the rest of the row (couplings, input gains, offset) is then fitted on the plain
+        data with those held, and every other row is the plain fit. With ``notch_harmonics``
+        the notch then shapes only that weighted (mode) stage: the forcing gains keep every
+        band. ``None`` (default): ``emphasis`` weighs every row as a whole. On the real
+        OpenFAST runs ``emphasis: [0.4, 10], emphasis_rows: [tt_disp], notch_harmonics: [3],
+        notch_inputs: true`` puts the fitted tower mode at 0.53-0.55 Hz (OpenFAST's tower
+        fore-aft mode; the plain fit: 0.36-0.40 Hz, on 3P) and the closed loops stay up
+        (``benchmarks.controller_ranking --judge loo``: 1 failed of 14 as without, DEL rank
+        correlation 0.89 / 0.71 against 0.71 / 0.54, mean |DEL error| 25 % / 64 % against
+        30 % / 66 %); judged on seed 3 the DEL is under-predicted by 15-30 % on most designs
+        (mean |DEL error| 18 % / 27 % against 12 % / 20 %, rank correlation 0.89 / 0.93 against
+        0.96 / 0.79, tower-band peak within 5 % of OpenFAST's, mostly 3P there, in 4 of 14 runs
+        against 5): the rotor's 3P forcing, which the
+        plain fit's mode on 3P stood in for, is not among the inputs. Off by default.
+    notch_inputs : bool
+        Apply the ``notch_harmonics`` band-stops to the inputs as well (the same linear filter
+        on both sides of ``xi' = A xi + B u`` keeps the relation exact; a notch on the states
+        only leaves the inputs' 3P content, e.g. the rotor-averaged wind's, unexplained).
     margin : float
         Every eigenvalue of every ``A`` (and of the interpolated ``A(s)``, checked on 100
         points per interval) has real part ``<= -margin`` [1/s]. Guaranteed: where the
@@ -169,6 +190,7 @@ class FitSpec:
     smooth_hz: float | None = 1.0
     smooth_inputs: bool = False
     emphasis: Sequence[float] | None = None
+    emphasis_rows: Sequence[str] | None = None
     margin: float = 1e-3
     bin_width: float = 1.0
     start_wind: float | None = None
@@ -182,6 +204,7 @@ class FitSpec:
     min_duration: float = 60.0
     notch_harmonics: Sequence[int] = ()
     notch_width: float = 0.12
+    notch_inputs: bool = False
     thrust_path: bool = False
 
     def __post_init__(self) -> None:
@@ -192,6 +215,16 @@ class FitSpec:
             if not ok:
                 raise DFSMError(f"fit spec: emphasis must be [f_hz, gain], two positive numbers; got {e!r}")
             self.emphasis = (float(e[0]), float(e[1]))
+        if self.emphasis_rows is not None:
+            rows = self.emphasis_rows
+            if isinstance(rows, str) or not all(isinstance(n, str) for n in rows):
+                raise DFSMError(f"fit spec: emphasis_rows must be a list of state names; got {rows!r}")
+            bad = [n for n in rows if n not in self.states]
+            if bad:
+                raise DFSMError(f"fit spec: emphasis_rows: {bad} not among the states {list(self.states)}")
+            if self.emphasis is None:
+                raise DFSMError("fit spec: emphasis_rows needs emphasis ([f_hz, gain]) to weigh those rows by")
+            self.emphasis_rows = tuple(rows)
 
     def resolved(self, runs: Sequence[TimeSeries] = ()) -> "FitSpec":
         """A copy with the data-dependent defaults (``inputs``, ``row_regressors``) filled in."""
@@ -213,7 +246,7 @@ class FitSpec:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        for k in ("states", "inputs", "outputs", "first_order", "notch_harmonics"):
+        for k in ("states", "inputs", "outputs", "first_order", "notch_harmonics", "emphasis_rows"):
             d[k] = None if d[k] is None else list(d[k])
         d["input_lags"] = {k: list(v) for k, v in self.input_lags.items()}
         if self.row_regressors is not None:
@@ -257,12 +290,14 @@ class RunData:
     sha256: str | None = None
     controller: str | None = None  # label of the controller the run was made with (meta["controller"])
     thrust: np.ndarray | None = None  # rotor thrust [N] (FitSpec.thrust_path)
+    mode: "RunData | None" = None  # the notched data the emphasized rows' modes are fitted on (emphasis_rows)
 
     def decimate(self, k: int) -> "RunData":
         s = slice(None, None, k)
         return RunData(self.t[s], self.X[:, s], self.Xdot[:, s], self.U[:, s], self.Y[:, s], self.source,
                        self.mean_wind, self.sha256, self.controller,
-                       None if self.thrust is None else self.thrust[s])
+                       None if self.thrust is None else self.thrust[s],
+                       None if self.mode is None else self.mode.decimate(k))
 
 
 def _lag_filter(u: np.ndarray, dt: float, tau: float) -> np.ndarray:
@@ -282,8 +317,14 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     """Turn one run into regression data: states, derivatives, inputs, outputs.
 
     Derivatives are taken on the whole (resampled, optionally smoothed) record by cubic
-    splines, then the first ``spec.transient`` seconds are dropped.
+    splines, then the first ``spec.transient`` seconds are dropped. With ``emphasis_rows``
+    the rotor-harmonic notch shapes only :attr:`RunData.mode` (the data the emphasized rows'
+    stiffness and damping are fitted on); the returned data keep every band.
     """
+    if spec.notch_harmonics and spec.emphasis_rows is not None:
+        plain = prepare_run(ts, structure, replace(spec, notch_harmonics=()))
+        plain.mode = prepare_run(ts, structure, replace(spec, emphasis_rows=None))
+        return plain
     needed = list(dict.fromkeys([*structure.states, *structure.inputs, *structure.outputs,
                                  *(["rot_thrust"] if spec.thrust_path else [])]))
     if "wind_rotor_free" in needed and "wind_rotor_free" not in ts:
@@ -310,6 +351,8 @@ def prepare_run(ts: TimeSeries, structure: ModelStructure, spec: FitSpec) -> Run
     if spec.smooth_hz and spec.smooth_inputs:
         # the same filter on both sides of xi' = A xi + B u keeps the relation exact
         U = zero_phase_lowpass(U, dt, spec.smooth_hz)
+    if spec.notch_harmonics and spec.notch_inputs:
+        U = _notch_rotor_harmonics(U, ts, dt, spec)
     lags = [_lag_filter(U[structure.inputs.index(n)], dt, tau) for n, tau in structure.lag_states]
     lag_dot = [(U[structure.inputs.index(n)] - z) / tau for (n, tau), z in zip(structure.lag_states, lags)]
     X = np.vstack([pos, d1[so], *lags]) if lags else np.vstack([pos, d1[so]])
@@ -346,7 +389,7 @@ class _BinProblem:
     """Scaled regression data and structure of one bin."""
 
     def __init__(self, runs: list[RunData], st: ModelStructure, emphasis: Sequence[float] | None = None,
-                 thrust_path: bool = False):
+                 thrust_path: bool = False, emphasis_rows: Sequence[str] | None = None):
         self.st = st
         self.runs = runs
         self.thrust_path = thrust_path and all(r.thrust is not None for r in runs)
@@ -359,16 +402,22 @@ class _BinProblem:
         # by run; the same linear filter on regressors and targets keeps the relation exact
         # and only reweighs it. Reports (equation error) and the output fit use the raw data.
         self.Phi_w, self.T_w = self.Phi, self.T
-        if emphasis:
+        # emphasis_rows: the states whose rows get it (None: every row); the others keep the
+        # plain data (each row is its own regression)
+        n_s = len(st.states)
+        row_state = [st.states[r] if r < n_s else st.second_order[r - n_s] for r in self.rows]
+        self.emph = np.array([bool(emphasis) and (emphasis_rows is None or s in emphasis_rows) for s in row_state])
+        if self.emph.any():
             f_hz, gain = float(emphasis[0]), float(emphasis[1])
             pw, tw = [], []
             for r in runs:
                 sos = butter(2, f_hz, "highpass", fs=1.0 / float(np.median(np.diff(r.t))), output="sos")
-                phi = np.vstack([r.X, r.U])
+                m = r.mode if r.mode is not None else r
+                phi = np.vstack([m.X, m.U])
                 pw.append(phi + gain * sosfiltfilt(sos, phi, axis=1))
-                tw.append(r.Xdot[self.rows] + gain * sosfiltfilt(sos, r.Xdot[self.rows], axis=1))
+                tw.append(m.Xdot[self.rows] + gain * sosfiltfilt(sos, m.Xdot[self.rows], axis=1))
             self.Phi_w = np.vstack([np.hstack(pw), np.ones((1, X.shape[1]))])
-            self.T_w = np.hstack(tw)
+            self.T_w = np.where(self.emph[:, None], np.hstack(tw), self.T)
         self.Y = np.hstack([r.Y for r in runs])
         # scaling: regressors by their std (constant column by 1), targets by their std
         sp = self.Phi.std(axis=1)
@@ -380,6 +429,17 @@ class _BinProblem:
         self.st_t = stt
         Ps = self.Phi_w / sp[:, None]
         self.G = Ps @ Ps.T / Ps.shape[1]
+        # emphasis_rows: those rows take only their own stiffness and damping (coefficients on
+        # their position and rate) from the weighted fit; the rest of the row is fitted on the
+        # plain data with those held, so the weighting moves the mode, not the low-frequency balance
+        self.own = np.zeros((self.rows.size, len(st.regressor_names)), dtype=bool)
+        if emphasis_rows is not None and self.emph.any():
+            names = st.regressor_names
+            for i, s in enumerate(row_state):
+                if self.emph[i]:
+                    self.own[i] = [n in (s, f"d_{s}") for n in names]
+            P0 = self.Phi / sp[:, None]
+            self.G = P0 @ P0.T / P0.shape[1]
         self.A0, self.B0 = st.known_part()
         self.n_x, self.n_u = st.n_x, st.n_u
         self.mask = st.free_mask()                                  # (n_unk, n_reg)
@@ -411,20 +471,32 @@ class _BinProblem:
         """
         if prior is None and getattr(self, "_ls", None) is not None:
             return self._ls
-        Ps = self.Phi_w / self.sp[:, None]
-        Ts = self.T_w / self.st_t[:, None]
-        N = Ps.shape[1]
+        Pw = self.Phi_w / self.sp[:, None]
+        P0 = self.Phi / self.sp[:, None]
+        Tw = self.T_w / self.st_t[:, None]
+        T0 = self.T / self.st_t[:, None]
+        N = Pw.shape[1]
         out = np.zeros(self.mask.shape)
         ref = None if prior is None else self.to_scaled(prior[0])
+
+        def solve(P, T, cols, r):
+            if prior is None:
+                return np.linalg.lstsq(P[cols].T, T, rcond=None)[0]
+            lam = prior[1]
+            G = P[cols] @ P[cols].T / N + lam * np.eye(int(cols.sum()))
+            return np.linalg.solve(G, P[cols] @ T / N + lam * r[cols])
+
         for i in range(self.mask.shape[0]):  # each row on its own regressors
             cols = self.mask[i]
-            if prior is None:
-                sol, *_ = np.linalg.lstsq(Ps[cols].T, Ts[i], rcond=None)
+            r = None if ref is None else ref[i]
+            if self.emph[i]:
+                out[i, cols] = solve(Pw, Tw[i], cols, r)
             else:
-                lam = prior[1]
-                G = Ps[cols] @ Ps[cols].T / N + lam * np.eye(int(cols.sum()))
-                sol = np.linalg.solve(G, Ps[cols] @ Ts[i] / N + lam * ref[i, cols])
-            out[i, cols] = sol
+                out[i, cols] = solve(P0, T0[i], cols, r)
+            own = self.own[i] & cols
+            if own.any():  # held own stiffness/damping, the rest on the plain data
+                rest = cols & ~own
+                out[i, rest] = solve(P0, T0[i] - out[i, own] @ P0[own], rest, r)
         result = self.from_scaled(out)
         if prior is None and self.thrust_path:
             result = self._thrust_rows(result)
@@ -454,14 +526,17 @@ class _BinProblem:
         for i, r in enumerate(self.rows):
             if r < n_s:  # first-order rows (generator speed) keep their own regression
                 continue
-            cols = sorted(set(x_cols) | set(wave_cols))
+            own = np.flatnonzero(self.own[i])  # held stiffness/damping (emphasis_rows)
+            cols = sorted((set(x_cols) | set(wave_cols)) - set(own.tolist()))
+            target = self.T[i] - Theta[i, own] @ self.Phi[own] if own.size else self.T[i]
             R = np.vstack([self.Phi[cols], T_hat[None], np.ones((1, T_hat.size))])
             rs = R.std(axis=1)
             rs[rs == 0] = 1.0
-            coef, *_ = np.linalg.lstsq((R / rs[:, None]).T, self.T[i], rcond=None)
+            coef, *_ = np.linalg.lstsq((R / rs[:, None]).T, target, rcond=None)
             coef = coef / rs
             row = np.zeros(len(names))
             row[cols] = coef[:len(cols)]
+            row[own] = Theta[i, own]
             row += coef[len(cols)] * theta_T
             row[-1] += coef[-1]
             out[i] = row * self.mask[i]
@@ -937,7 +1012,7 @@ def fit_dfsm(runs: Iterable[TimeSeries], spec: FitSpec | None = None,
     results: dict[int, dict] = {}
     s_points = [0.25, 0.5, 0.75]
     for i, nb in _walk_order(len(keys), start):
-        bp = _BinProblem(groups[keys[i]], st, spec.emphasis, spec.thrust_path)
+        bp = _BinProblem(groups[keys[i]], st, spec.emphasis, spec.thrust_path, spec.emphasis_rows)
         warm = pri = None
         if prior is not None:
             pm = prior.matrices(winds[i])

@@ -660,7 +660,11 @@ def recorded_state(model: DFSM, ts: TimeSeries, k: int = 0) -> np.ndarray:
     x = [pos[:, k]]
     x.append(np.array([rates[st.states.index(s), k] for s in st.second_order]))
     for name, tau in st.lag_states:
-        u = ts[name]
+        if name == "wind_rotor_free" and name not in ts:
+            from .derivatives import free_rotor_wind
+            u = free_rotor_wind(ts)
+        else:
+            u = ts[name]
         a = np.exp(-ts.dt / tau)
         z = u[0]
         for j in range(k):

@@ -359,3 +359,66 @@ def test_state_range_of_the_training_data_is_kept(known):
     x = runs[0]["ptfm_pitch"][k]
     tol = 0.02 * float(np.ptp(x))  # the fit resamples the 0.01 s runs to 0.05 s
     assert lo <= float(np.min(x)) + tol and hi >= float(np.max(x)) - tol and lo < hi
+
+
+def test_emphasis_rows_weigh_only_their_rows_and_keep_an_exact_relation_exact(known):
+    """emphasis_rows: the listed row takes its own stiffness and damping from the weighted
+    fit and the rest from the plain data; noise-free data still give the true matrices, and
+    every other row is exactly the plain fit."""
+    sysm, runs = known
+    plain = fit_dfsm(runs, exact_spec())
+    model = fit_dfsm(runs, exact_spec(emphasis=(0.3, 3.0), emphasis_rows=["tt_disp"]))
+    st = model.structure
+    rows = st.unknown_rows
+    tower = st.state_names.index("d_tt_disp")
+    for i, w in enumerate(WINDS):
+        true = _theta(sysm.A[i], sysm.B[i], sysm.c[i], rows)
+        got = _theta(model.A[i], model.B[i], model.c[i], rows)
+        rel = np.abs(got - true) / np.abs(true).max(axis=1, keepdims=True)
+        assert rel.max() < 5e-3, f"bin {w}: max row-relative error of [A|B|c] {rel.max():.2e}"
+        other = [r for r in rows if r != tower]
+        np.testing.assert_array_equal(model.A[i][other], plain.A[i][other])
+        np.testing.assert_array_equal(model.B[i][other], plain.B[i][other])
+
+
+def test_emphasis_rows_on_noisy_data_move_only_the_listed_row(known):
+    """On noisy data the weighting changes the listed row (it is not the plain fit) and leaves
+    the others as the plain fit (up to the stability projection, which sees all rows at once)."""
+    sysm = known[0]
+    noisy = [simulate_known(sysm, w, 300.0, 0.01, seed=s, noise=0.01) for w in WINDS for s in (1, 2)]
+    plain = fit_dfsm(noisy, exact_spec(smooth_hz=1.0))
+    model = fit_dfsm(noisy, exact_spec(smooth_hz=1.0, emphasis=(0.3, 3.0), emphasis_rows=["tt_disp"]))
+    st = model.structure
+    tower = st.state_names.index("d_tt_disp")
+    other = [r for r in st.unknown_rows if r != tower]
+    for i in range(len(WINDS)):
+        change = np.abs(model.A[i][tower] - plain.A[i][tower]).max() / np.abs(plain.A[i][tower]).max()
+        other_change = np.abs(model.A[i][other] - plain.A[i][other]).max() / np.abs(plain.A[i][other]).max()
+        assert change > 1e-3, change
+        assert other_change < 0.1 * change, (other_change, change)
+
+
+def test_emphasis_rows_are_checked():
+    from dfsm_core import DFSMError
+    with pytest.raises(DFSMError, match="emphasis_rows needs emphasis"):
+        FitSpec.from_dict({"emphasis_rows": ["tt_disp"]})
+    with pytest.raises(DFSMError, match=r"emphasis_rows: \['tower'\] not among the states"):
+        FitSpec.from_dict({"emphasis": [0.3, 3], "emphasis_rows": ["tower"]})
+    with pytest.raises(DFSMError, match="list of state names"):
+        FitSpec.from_dict({"emphasis": [0.3, 3], "emphasis_rows": "tt_disp"})
+    assert FitSpec.from_dict({"emphasis": [0.3, 3], "emphasis_rows": ["tt_disp"]}).to_dict()["emphasis_rows"] == ["tt_disp"]
+
+
+def test_notching_the_inputs_with_the_states_keeps_the_relation(known):
+    """A rotor-harmonic notch on the states only leaves the inputs' content in the notched
+    band unexplained; the same notch on the inputs (both sides of xi' = A xi + B u) recovers
+    the known matrices far better."""
+    sysm, runs = known
+    err = {}
+    for ni in (False, True):
+        model = fit_dfsm(runs, exact_spec(notch_harmonics=[3], notch_width=0.3, notch_inputs=ni))
+        rows = model.structure.unknown_rows
+        err[ni] = max(
+            np.abs(np.hstack([model.A[i][rows], model.B[i][rows]]) - np.hstack([sysm.A[i][rows], sysm.B[i][rows]])).max()
+            / np.abs(np.hstack([sysm.A[i][rows], sysm.B[i][rows]])).max() for i in range(len(WINDS)))
+    assert err[True] < 0.5 * err[False], err
