@@ -17,6 +17,12 @@ the physical band; the issue's two "silent" divergences among them), Spearman rh
 and mean |DEL error| 12 % / 18 % on the 5 + 5 others; seven-controller fit, no failure, rho
 0.96 / 0.79, mean |DEL error| 12 % / 20 %, nominal pitch RMS error 0.48 deg, DEL 13 %.
 
+``--fit-json '{"emphasis": [0.4, 10], "emphasis_rows": ["tt_disp"], "notch_harmonics": [3],
+"notch_inputs": true}'`` (tower mode at OpenFAST's 0.53-0.55 Hz instead of on 3P): seed 3 rho
+0.89 / 0.93, mean |DEL error| 18 % / 27 % (under-predicted: the 3P forcing is not an input),
+nominal pitch RMS error 0.46 deg, 0 failed; ``--judge loo`` rho 0.89 / 0.71 (default 0.71 /
+0.54), mean |DEL error| 25 % / 64 % (default 30 % / 66 %), 1 failed either way. Off by default.
+
 ``--judge seed1`` replays the seed-1 (training) runs instead, ``--judge loo`` too but each
 of the six DOE designs with a model fitted without that design's runs (leave one controller
 out): development checks that do not look at seed 3. Last line: one JSON object; top-level figures are those of the

@@ -31,8 +31,11 @@ VALID = ("U12_S12003.outb", "U14_S14003.outb", "U16_S16003.outb")
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_fit_options(ap)
+    ap.add_argument("--fit-json", default=None, help="further FitSpec fields as a JSON object (development)")
     args = ap.parse_args(argv)
     fit = fit_options(args)
+    if args.fit_json:
+        fit.update(json.loads(args.fit_json))
     d = shared_data() / "openfast"
     discon = d / "DISCON.IN"
     train = [read_run(d / f) for f in TRAIN]

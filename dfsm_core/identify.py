@@ -119,8 +119,9 @@ class FitSpec:
         30 % / 66 %); judged on seed 3 the DEL is under-predicted by 15-30 % on most designs
         (mean |DEL error| 18 % / 27 % against 12 % / 20 %, rank correlation 0.89 / 0.93 against
         0.96 / 0.79, tower-band peak within 5 % of OpenFAST's, mostly 3P there, in 4 of 14 runs
-        against 5): the rotor's 3P forcing, which the
-        plain fit's mode on 3P stood in for, is not among the inputs. Off by default.
+        against 5), and ``benchmarks.openfast_fidelity`` worsens (pitch RMS error 0.56 deg, DEL
+        23 %, against 0.46 deg, 7.8 %): the rotor's 3P forcing, which the plain fit's mode on 3P
+        stood in for, is not among the inputs. Off by default.
     notch_inputs : bool
         Apply the ``notch_harmonics`` band-stops to the inputs as well (the same linear filter
         on both sides of ``xi' = A xi + B u`` keeps the relation exact; a notch on the states
