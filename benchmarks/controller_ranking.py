@@ -15,7 +15,9 @@ speed or power went negative).
 Measured (default FitSpec, seed 3): nominal-only fit, 4 of 14 runs fail (power or speed out of
 the physical band; the issue's two "silent" divergences among them), Spearman rho 0.80 / 0.90
 and mean |DEL error| 12 % / 18 % on the 5 + 5 others; seven-controller fit, no failure, rho
-0.96 / 0.79, mean |DEL error| 12 % / 20 %, nominal pitch RMS error 0.48 deg, DEL 13 %.
+0.96 / 0.79, mean |DEL error| 12 % / 20 %, nominal pitch RMS error 0.48 deg, DEL 13 %; mean signed DEL error (``del_bias_*``) +8 % / +17 %:
+at 16 m/s the error is design 02's (``omega_pc`` 0.3, ``zeta_pc`` 3.0: +79 %), the other six
+average 10 %.
 
 ``--fit-json '{"emphasis": [0.4, 10], "emphasis_rows": ["tt_disp"], "notch_harmonics": [3],
 "notch_inputs": true}'`` (tower mode at OpenFAST's 0.53-0.55 Hz instead of on 3P): seed 3 rho
@@ -121,6 +123,8 @@ def evaluate(model, runs_by_design: dict[str, list], data, models: dict | None =
         else:
             res[f"rho_{w}"] = None
         res[f"del_err_{w}"] = float(np.mean([abs(r["del_err"]) for r in ok])) if ok else None
+        # bias (mean signed error) vs scatter: which part of the DEL error is common to all designs
+        res[f"del_bias_{w}"] = float(np.mean([r["del_err"] for r in ok])) if ok else None
         res[f"n_ranked_{w}"] = len(ok)
     res["failed"] = sum(r["failed"] for r in rows)
     res["silent_divergence"] = sum(r["silent"] for r in rows)
@@ -133,6 +137,7 @@ def evaluate(model, runs_by_design: dict[str, list], data, models: dict | None =
     res["tower_peak_within_5pct"] = sum(abs(r["tower_peak_sim"] / r["tower_peak_ref"] - 1) <= 0.05 for r in ok)
     res["tower_peaks_hz"] = [[r["design"], r["wind"], round(r["tower_peak_sim"], 3), round(r["tower_peak_ref"], 3)]
                              for r in ok]
+    res["del_errs"] = [[r["design"], r["wind"], round(r["del_err"], 3)] for r in ok]
     res["failure_reasons"] = [f"c{r['design']} U{r['wind']}: {r['reason']}" for r in rows if r["failed"]]
     return res
 
@@ -171,7 +176,8 @@ def main(argv=None) -> dict:
         r["n_train"] = len(train)
         result[label] = r
     top = result.get("all_controllers") or result.get("nominal_only")
-    out = {k: top[k] for k in ("rho_14", "rho_16", "del_err_14", "del_err_16", "failed", "silent_divergence",
+    out = {k: top[k] for k in ("rho_14", "rho_16", "del_err_14", "del_err_16", "del_bias_14", "del_bias_16",
+                               "failed", "silent_divergence",
                                "pitch_rms_nominal", "del_err_nominal", "tower_peak_err", "tower_peak_within_5pct")}
     out["fit"] = {"training": "all_controllers" if "all_controllers" in result else "nominal_only", **fit}
     out["judge"] = args.judge
