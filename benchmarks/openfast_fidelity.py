@@ -75,6 +75,7 @@ def main(argv=None) -> dict:
         ref[f"reference_{name}_mean_err"] = float(np.mean([abs(m) for m, _ in vals]))
         if name != "del":
             ref[f"reference_{name}_std_ratio"] = float(np.mean([s for _, s in vals]))
+    starts = _lf_starts(model, train, valid, discon, fit)
     result = {
         "fit": fit,
         "pitch_rms_deg": summ.get("pitch_rms"),
@@ -87,9 +88,40 @@ def main(argv=None) -> dict:
         "fit_s": round(fit_s, 3),
         "wind_input": model.structure.inputs[0],
         **ref,
+        "lf_start": starts,
     }
     print(json.dumps(result))
     return result
+
+
+def _lf_starts(model, train, valid, discon, fit) -> dict:
+    """The validation runs replayed from the start an LF evaluation makes (no recorded state):
+    the training operating point (the default) and the open-loop steady state, for the model
+    above and for one fitted on a single short run (60 s, 20 s transient: a study's training
+    stage with one OpenFAST run at x_init)."""
+    from dfsm_core.identify import FitSpec, fit_dfsm
+    from dfsm_core.validate import validate_dfsm
+
+    short_fit = {**(fit or {}), "transient": 20.0, "min_duration": 30.0, "margin": 0.01}
+    short = fit_dfsm([train[1].trim(0.0, 60.0)], FitSpec.from_dict(short_fit))
+    out: dict = {}
+    print(f"\nLF start (no recorded state), 100-400 s vs OpenFAST:")
+    print(f"{'model':<14}{'start':<17}{'failed':>7}{'pitch rms':>10}{'DEL err':>9}{'gs(0) rpm':>11}")
+    for label, m in (("3 runs", model), ("1 short run", short)):
+        for start in ("operating_point", "steady"):
+            with quiet_fortran():
+                rep = validate_dfsm(m, valid, lambda dt, n: RoscoController(discon, dt, n=n), start=start)
+            summ = rep.summary()
+            gs0 = [float(r.outputs["gen_speed"][0, 0]) * 30 / np.pi for r in rep.results]
+            key = f"{'three_runs' if m is model else 'one_short_run'}_{start}"
+            out[key] = {"failed": summ["failed_cases"], "pitch_rms_deg": summ.get("pitch_rms"),
+                        "del_rel_err": summ.get("del_rel_err"), "gen_speed_t0_rpm": gs0,
+                        "reasons": [r["reason"] for r in rep.runs if r["failed"]]}
+            pr, de = summ.get("pitch_rms"), summ.get("del_rel_err")
+            print(f"{label:<14}{start:<17}{summ['failed_cases']:>7}"
+                  f"{pr if pr is not None else float('nan'):10.2f}{de if de is not None else float('nan'):9.1%}"
+                  f"{'  ' + '/'.join(f'{g:.1f}' for g in gs0):>11}")
+    return out
 
 
 if __name__ == "__main__":

@@ -36,7 +36,12 @@ from .control.base import Commands, Controller, Measurements
 from .dfsm import DFSM
 from .timeseries import TimeSeries
 
-__all__ = ["DFSMPlant", "SimResult", "simulate", "recorded_state", "check_band", "STATE_RANGE_FACTOR", "ENGINES"]
+__all__ = ["DFSMPlant", "SimResult", "simulate", "recorded_state", "check_band", "STATE_RANGE_FACTOR", "ENGINES",
+           "RESET_STARTS"]
+
+#: How :meth:`DFSMPlant.reset` picks the initial state when none is given (``init={"start": ...}``
+#: of :func:`simulate`): the training operating point (default) or the open-loop equilibrium.
+RESET_STARTS: tuple[str, ...] = ("operating_point", "steady")
 
 
 class DFSMPlant:
@@ -141,13 +146,25 @@ class DFSMPlant:
         return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), (n,)))
 
     # ------------------------------------------------------------ protocol
-    def reset(self, wind, wave, *, gen_torque=None, pitch=None, x0=None, schedule=None) -> None:
-        """Start at the steady state of each wind, with the given or the training-mean commands.
+    def reset(self, wind, wave, *, gen_torque=None, pitch=None, x0=None, schedule=None,
+              start: str = "operating_point") -> None:
+        """Start each simulation at the model's operating point, or at a given state.
+
+        ``start="operating_point"`` (default): the training operating point at the scheduling
+        wind, ``x_op`` and ``u_op`` interpolated between the bins (the mean state and inputs of
+        the closed-loop training data, so a state the plant was seen in). ``start="steady"``:
+        the open-loop equilibrium ``x = -A^-1 (B u + c)`` at the first wind sample with the
+        commands held, which for a model fitted on little data can lie far from anything it
+        was trained on (a DFSM fitted on one short OpenFAST run started there above its
+        overspeed band). The commands are the given ones or the operating point's. A model
+        without an operating point (``x_op`` all zero) starts at the steady state.
 
         ``x0`` (shape ``(n, n_x)``, the model's state layout) starts from a given state
         instead, e.g. a recorded one (:func:`recorded_state`); ``schedule`` [m/s] sets the
         initial scheduling wind (default: the first wind sample).
         """
+        if start not in RESET_STARTS:
+            raise ValueError(f"start must be one of {RESET_STARTS}; got {start!r}")
         wind = np.atleast_1d(np.asarray(wind, dtype=float))
         n = wind.size
         wave = np.broadcast_to(np.asarray(wave, dtype=float), (n,))
@@ -157,8 +174,9 @@ class DFSMPlant:
         x = np.empty((n, st.n_x))
         tq = np.empty(n)
         pt = np.empty(n)
+        at_op = start == "operating_point" and bool(np.any(self.model.x_op))
         for j in range(n):
-            m = self.model.matrices(wind[j])
+            m = self.model.matrices(self.s[j] if at_op else wind[j])
             u = m["u_op"].copy()
             u[0] = wind[j]
             if gen_torque is not None and "gen_torque" in self._idx:
@@ -167,7 +185,7 @@ class DFSMPlant:
                 u[self._idx["pitch"]] = np.broadcast_to(pitch, (n,))[j]
             if "wave" in self._idx:
                 u[self._idx["wave"]] = wave[j]
-            x[j] = np.linalg.solve(m["A"], -(m["B"] @ u + m["c"]))
+            x[j] = m["x_op"] if at_op else np.linalg.solve(m["A"], -(m["B"] @ u + m["c"]))
             tq[j] = u[self._idx["gen_torque"]] if "gen_torque" in self._idx else 0.0
             pt[j] = u[self._idx["pitch"]] if "pitch" in self._idx else 0.0
         if x0 is not None:

@@ -17,7 +17,7 @@ import numpy as np
 
 from .derivatives import free_rotor_wind
 from .metrics import damage_equivalent_load, psd, psd_peaks
-from .simulate import DFSMPlant, SimResult, recorded_state, simulate
+from .simulate import RESET_STARTS, DFSMPlant, SimResult, recorded_state, simulate
 from .timeseries import TimeSeries
 
 __all__ = ["COMPARED", "compare_runs", "validate_dfsm", "ValidationReport", "plot_validation"]
@@ -117,7 +117,7 @@ class ValidationReport:
 
 
 def validate_dfsm(model, runs: list[TimeSeries], make_controller: Callable[[float, int], object], *,
-                  dt: float | None = None, t_start: float = 100.0) -> ValidationReport:
+                  dt: float | None = None, t_start: float = 100.0, start: str = "recorded") -> ValidationReport:
     """Replay each run in closed loop with the DFSM and compare.
 
     Parameters
@@ -133,7 +133,14 @@ def validate_dfsm(model, runs: list[TimeSeries], make_controller: Callable[[floa
         Controller step [s]; default the runs' own step.
     t_start : float
         Transient dropped before comparing [s].
+    start : {"recorded", "operating_point", "steady"}
+        Initial state: ``"recorded"`` (default) the run's own first state, commands and
+        scheduling wind; otherwise the start an optimizer's LF evaluation makes
+        (:meth:`~dfsm_core.simulate.DFSMPlant.reset` with that ``start``), which shows what the
+        choice of start costs.
     """
+    if start not in ("recorded", *RESET_STARTS):
+        raise ValueError(f"start must be 'recorded' or one of {RESET_STARTS}; got {start!r}")
     report = ValidationReport()
     refs = []
     for ts in runs:
@@ -151,7 +158,8 @@ def validate_dfsm(model, runs: list[TimeSeries], make_controller: Callable[[floa
             env["wind_rotor_free"] = np.array([free_rotor_wind(r) for r in batch])
         w_in = model.structure.inputs[0]
         n_tau = max(1, int(round(model.schedule_tau / step)))
-        init = {"gen_torque": np.array([r["gen_torque"][0] for r in batch]),
+        init = {"start": start} if start != "recorded" else {
+                "gen_torque": np.array([r["gen_torque"][0] for r in batch]),
                 "pitch": np.array([r["pitch"][0] for r in batch]),
                 # the run's own initial state and operating point, not a steady state of a gust
                 "x0": np.array([recorded_state(model, r) for r in batch]),

@@ -8,7 +8,7 @@
   whose reason quotes OpenFAST's own console output.
 - A worker whose configured OpenFAST is missing or fails ``-v`` refuses to start, saying why.
 
-Cases are short (40 s simulated at most); the test takes 2-4 minutes on a loaded 2-core machine.
+Cases are short (100 s simulated at most); the test takes 2-4 minutes on a loaded 2-core machine.
 """
 from __future__ import annotations
 
@@ -51,21 +51,17 @@ def _spec(deck, exe, **hf):
     return {
         "name": "openfast_mf", "kind": "controller", "fidelity": "multi", "variables": VARS[:1],
         "objectives": ["del_t"], "constraints": [{"name": "overspeed_ratio", "upper": 1.25}],
-        "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 60, "transient": 20,
+        "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 100, "transient": 20,
                        "wind": {"field": "turbsim", "grid_points": 5}},
         "hf": {"backend": "openfast", "deck": str(deck), "executable": str(exe), "time_limit_s": 900,
                "initial_conditions": "iea15", **hf},
-        # one training run (x_init), 40 s after the transient
-        "dfsm": {"build": {"design_points": 0, "fit": {"transient": 20, "min_duration": 30, "margin": 0.01}}},
+        # one training run (x_init), 80 s after the transient: a DFSM fitted on 40 s replays its own
+        # run into negative power at ~40 s (benchmarks.openfast_fidelity, "LF start"), on 80 s it holds
+        "dfsm": {"build": {"design_points": 0, "fit": {"transient": 20, "min_duration": 60, "margin": 0.01}}},
         "optimizer": {"trust_region": {"max_iter": 1, "lf_maxiter": 3, "lf_fd_scheme": "forward"}},
     }
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect (issue #11, found at the merge of #10's physical band): the DFSM fitted on one "
-    "short OpenFAST run starts its LF case at its open-loop steady state, 12-13 rpm, above the "
-    "overspeed band (11.8 rpm), so the LF point fails at t = 0 and the study fails; the start state "
-    "should come from the training operating point (model.x_op), not the open-loop equilibrium"))
 def test_openfast_study_fits_its_dfsm_and_runs_mf_through_celery(stack, api, openfast_deck, openfast_exe,
                                                                   turbsim_exe):
     team_id, h = new_team(stack, "openfast")
