@@ -20,7 +20,7 @@ HF results are cached on disk (``--cache``, one JSON file per content key): a re
 (only points not yet run cost OpenFAST runs). Counts are per method (distinct HF points each
 method asked for), whatever the cache held.
 
-    python -m benchmarks.openfast_study [--duration 250] [--transient 50] [--max-evals 8]
+    python -m benchmarks.openfast_study [--duration 250] [--transient 50] [--max-evals 40] [--mf-max-hf 12]
 """
 from __future__ import annotations
 
@@ -119,16 +119,26 @@ def _setup(args):
 class _Counting:
     """Distinct HF points one method asked for (cache hits included) and the OpenFAST time."""
 
-    def __init__(self, inner) -> None:
+    def __init__(self, inner, label: str = "") -> None:
         self.inner = inner
+        self.label = label
         self.hf_points: set[str] = set()
         self.lf_points: set[str] = set()
+        self.t0 = time.perf_counter()
 
     def evaluate(self, points, fidelity):
         for p in points:
             (self.hf_points if fidelity == "high" else self.lf_points).add(json.dumps(
                 {k: round(float(v), 12) for k, v in sorted(p.items())}))
-        return self.inner.evaluate(points, fidelity)
+        out = self.inner.evaluate(points, fidelity)
+        if fidelity == "high" and self.label:  # progress on stderr: a stopped run shows what it did
+            for p, r in zip(points, out):
+                m = r.metrics or {}
+                print(f"[{self.label} HF {len(self.hf_points)} @ {time.perf_counter() - self.t0:.0f} s] "
+                      f"{ {k: round(float(v), 5) for k, v in p.items()} } "
+                      f"DEL {m.get('del_t', float('nan')) / 1e3:.5g} kN m overspeed {m.get('overspeed_ratio', float('nan')):.3f}"
+                      f"{' FAILED: ' + str(r.reason)[:120] if r.failed else ''}", file=sys.stderr, flush=True)
+        return out
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
@@ -146,7 +156,7 @@ def _run_hf_only(args) -> dict:
     problem, ev, store, lc = _setup(args)
     with turbsim.use_store(store):
         store.ensure(lc)
-        cnt = _Counting(ev)
+        cnt = _Counting(ev, "HF-only")
         t0 = time.perf_counter()
         res = run_high(problem, cnt, {k: X_INIT[k] for k in DESIGN},
                        options=SingleFidelityOptions(max_evals=args.max_evals))
@@ -164,8 +174,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--duration", type=float, default=250.0, help="run length incl. transient [s]")
     ap.add_argument("--transient", type=float, default=50.0)
     ap.add_argument("--grid", type=int, default=21, help="TurbSim grid points per side")
-    ap.add_argument("--max-evals", type=int, default=8, help="HF-only budget of distinct OpenFAST points")
-    ap.add_argument("--mf-max-hf", type=int, default=6)
+    ap.add_argument("--max-evals", type=int, default=40,
+                    help="HF-only budget of distinct OpenFAST points (set above what COBYQA needs to converge)")
+    ap.add_argument("--mf-max-hf", type=int, default=12)
     ap.add_argument("--lf-max-evals", type=int, default=80)
     ap.add_argument("--work", default=str(ROOT / ".dfsm" / "openfast_study"),
                     help="cache, TurbSim fields and run folders")
@@ -239,7 +250,7 @@ def main(argv=None) -> dict:
         print(f"LF only: {res_lf.n_lf} LF calls in {lf_s:.0f} s; {res_lf.message}")
 
         # --- MF
-        mf = _Counting(mf_ev)
+        mf = _Counting(mf_ev, "MF")
         mf.hf_points.add(json.dumps({k: round(float(v), 12) for k, v in sorted(X_INIT.items())}))
         t0 = time.perf_counter()
         res_mf = run_multifidelity(problem, mf, x0, options=dataclasses.replace(MF_OPTIONS, max_hf=args.mf_max_hf),
