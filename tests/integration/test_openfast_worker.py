@@ -97,10 +97,10 @@ def test_openfast_study_fits_its_dfsm_and_runs_mf_through_celery(stack, api, ope
     assert len(fields) == 1, fields
 
 
-def _bad_deck(src_fst: Path, tmp: Path) -> Path:
-    """A copy of the deck (links) whose ElastoDyn file OpenFAST refuses (NumBl = 7)."""
+def _edited_deck(src_fst: Path, tmp: Path, param: str, line: str) -> Path:
+    """A copy of the deck (links) whose ElastoDyn line ``param`` is replaced by ``line``."""
     src_root = src_fst.parents[1]
-    dst_root = tmp / "deck"
+    dst_root = tmp / f"deck-{param}"
     for d in src_root.iterdir():
         if d.is_dir():
             (dst_root / d.name).mkdir(parents=True, exist_ok=True)
@@ -112,9 +112,20 @@ def _bad_deck(src_fst: Path, tmp: Path) -> Path:
     ed = dst_root / src_fst.parent.name / "IEA-15-240-RWT-UMaineSemi_ElastoDyn.dat"
     text = ed.read_text()
     ed.unlink()
-    ed.write_text("".join("          7   NumBl       - Number of blades (-)\n" if " NumBl " in ln else ln
-                          for ln in text.splitlines(True)))
+    ed.write_text("".join(line if f" {param} " in ln else ln for ln in text.splitlines(True)))
     return dst_root / src_fst.parent.name / src_fst.name
+
+
+def _bad_deck(src_fst: Path, tmp: Path) -> Path:
+    """A deck OpenFAST refuses at input (NumBl = 7)."""
+    return _edited_deck(src_fst, tmp, "NumBl", "          7   NumBl       - Number of blades (-)\n")
+
+
+def _runaway_deck(src_fst: Path, tmp: Path) -> Path:
+    """A deck whose case diverges in OpenFAST's time integration: the rotor starts at 60 rpm
+    (8 x rated), the blade tips pass Mach 1 and AeroDyn's unsteady aerodynamics aborts the run
+    at its first step, with OpenFAST's own error."""
+    return _edited_deck(src_fst, tmp, "RotSpeed", "       60.0   RotSpeed    - Initial or fixed rotor speed (rpm)\n")
 
 
 def _high(deck, exe, **hf):
@@ -133,7 +144,8 @@ def test_openfast_failures_become_failed_evaluations_with_openfast_s_message(sta
     try:
         sid_bad = submit(api, h, _high(bad, openfast_exe, time_limit_s=300))
         sid_slow = submit(api, h, _high(openfast_deck, openfast_exe, time_limit_s=4))
-        bodies = [poll(api, h, sid, timeout=600) for sid in (sid_bad, sid_slow)]
+        sid_run = submit(api, h, _high(_runaway_deck(openfast_deck, tmp_path), openfast_exe, time_limit_s=300))
+        bodies = [poll(api, h, sid, timeout=600) for sid in (sid_bad, sid_slow, sid_run)]
     finally:
         w.stop()
     for b in bodies:
@@ -147,6 +159,13 @@ def test_openfast_failures_become_failed_evaluations_with_openfast_s_message(sta
     assert slow_row.state == "failed"
     assert "OpenFAST run failed" in slow_row.reason and "did not finish within 4 s and was killed" in slow_row.reason, \
         slow_row.reason
+    (run_row,) = [r for r in study_rows(stack, sid_run) if r.fidelity == "high"]
+    assert run_row.state == "failed"
+    # OpenFAST's own words: where the run diverged, why, and that it aborted
+    assert "OpenFAST run failed" in run_row.reason and "exited with status" in run_row.reason, run_row.reason
+    assert "Mach number exceeds 1.0" in run_row.reason, run_row.reason
+    assert "OpenFAST encountered an error at simulation time" in run_row.reason, run_row.reason
+    assert "Aborting OpenFAST" in run_row.reason, run_row.reason
 
 
 @pytest.mark.parametrize("exe, message", [

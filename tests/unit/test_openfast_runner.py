@@ -1,7 +1,8 @@
 """OpenFAST case decks (written from the real IEA-15 VolturnUS-S deck) and the OpenFAST runner.
 
-The real OpenFAST (``../shared/bin``) runs in ``tests/unit/test_turbsim.py``,
-``tests/integration/test_openfast_worker.py`` and ``tests/e2e/test_hf_agent.py``; here
+The real OpenFAST (``../shared/bin``) runs here for a case that diverges (OpenFAST's own abort
+message must reach the caller), and in ``tests/unit/test_turbsim.py``,
+``tests/integration/test_openfast_worker.py`` and ``tests/e2e/test_hf_agent.py``; otherwise
 ``tests/fixtures/fake_openfast.py`` stands in for it, for what it serves better (fast checks of
 the case deck as OpenFAST reads it, and fault paths: crashes, garbage output, hangs). It is
 copied as ``openfast`` into a folder put first on PATH; it reads the case deck the way
@@ -293,3 +294,17 @@ def test_openfast_backend_runs_a_design_point(tmp_path, deck_fst, fake_openfast)
     np.testing.assert_array_equal(again.series["surge"], res.series["surge"])
     with pytest.raises(ValueError, match="plant parameter"):
         backend.run_case({**X_C, "column_spacing": 55.0}, LC, tmp_path)
+
+
+def test_a_diverging_real_openfast_case_fails_with_openfast_s_own_message(tmp_path, openfast_deck, openfast_exe):
+    """The rotor starts at 60 rpm (8 x rated): the blade tips pass Mach 1 and OpenFAST aborts in
+    its time integration; the backend raises with OpenFAST's words and keeps the case files."""
+    backend = get_backend("openfast", template_fst=openfast_deck, executable=str(openfast_exe), time_limit_s=300,
+                          deck_options={"initial_conditions": {"RotSpeed": 60.0}})
+    with pytest.raises(OpenFASTError) as exc:
+        backend.run_case(X_C, LC, tmp_path)
+    msg = str(exc.value)
+    assert "exited with status" in msg and "case files kept" in msg, msg
+    assert "Mach number exceeds 1.0" in msg, msg
+    assert "OpenFAST encountered an error at simulation time" in msg and "Aborting OpenFAST" in msg, msg
+    assert exc.value.fst and Path(exc.value.fst).is_file()
