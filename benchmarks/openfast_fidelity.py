@@ -5,7 +5,10 @@ each mean wind: 12, 14, 16 m/s), then drives it in closed loop with the REAL ROS
 (the parameter file the runs used) by the recorded wind and waves of the validation runs
 (seed 3) and compares 100-400 s with OpenFAST. The reference plant (the built-in stand-in)
 is driven by the same hub-height wind, waves and controller and compared too, so the README
-can say how close it is. Last line: one JSON object.
+can say how close it is. "LF start" (``lf_start`` in the JSON): the same runs, and one-run
+DFSMs on their own training runs, simulated from the start an optimizer's LF evaluation makes
+(no recorded state): the training operating point (the default) against the open-loop steady
+state. Last line: one JSON object.
 
     python -m benchmarks.openfast_fidelity
 """
@@ -121,6 +124,21 @@ def _lf_starts(model, train, valid, discon, fit) -> dict:
             print(f"{label:<14}{start:<17}{summ['failed_cases']:>7}"
                   f"{pr if pr is not None else float('nan'):10.2f}{de if de is not None else float('nan'):9.1%}"
                   f"{'  ' + '/'.join(f'{g:.1f}' for g in gs0):>11}")
+    # one-run DFSMs (20 s transient) replaying their own training run, as a study's LF case at x_init
+    print("\none-run DFSM replaying its own run (first T s, 20 s transient) from the LF start:")
+    own: dict = {}
+    for ts in train:
+        for T in (60.0, 80.0, 100.0):
+            run = ts.trim(0.0, T)
+            m = fit_dfsm([run], FitSpec.from_dict(short_fit))
+            for start in ("operating_point", "steady"):
+                with quiet_fortran():
+                    rep = validate_dfsm(m, [run], lambda dt, n: RoscoController(discon, dt, n=n), start=start,
+                                        t_start=20.0)
+                r = rep.runs[0]
+                own[f"{ts.source[-15:-5]}_T{T:g}_{start}"] = r["reason"] if r["failed"] else "ok"
+                print(f"{ts.source[-15:]:<17}T {T:5.0f} s  {start:<17}{r['reason'] if r['failed'] else 'ok'}")
+    out["own_run"] = own
     return out
 
 
