@@ -8,7 +8,8 @@
   whose reason quotes OpenFAST's own console output.
 - A worker whose configured OpenFAST is missing or fails ``-v`` refuses to start, saying why.
 
-Cases are short (100 s simulated at most); the test takes 2-4 minutes on a loaded 2-core machine.
+Cases are short (100 s simulated at most); this file took about 15 minutes at load average 10-20
+on the 2-core machine (the MF study, three OpenFAST runs of 100 s, most of it).
 """
 from __future__ import annotations
 
