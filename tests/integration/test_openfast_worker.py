@@ -9,7 +9,7 @@
 - A worker whose configured OpenFAST is missing or fails ``-v`` refuses to start, saying why.
 
 Cases are short (100 s simulated at most); this file took about 15 minutes at load average 10-20
-on the 2-core machine (the MF study, three OpenFAST runs of 100 s, most of it).
+on the 2-core machine (most of it the MF study's 100 s OpenFAST runs).
 """
 from __future__ import annotations
 
