@@ -8,7 +8,8 @@
   whose reason quotes OpenFAST's own console output.
 - A worker whose configured OpenFAST is missing or fails ``-v`` refuses to start, saying why.
 
-Cases are short (40 s simulated at most); the test takes 2-4 minutes on a loaded 2-core machine.
+Cases are short (100 s simulated at most); this file took about 15 minutes at load average 10-20
+on the 2-core machine (most of it the MF study's 100 s OpenFAST runs).
 """
 from __future__ import annotations
 
@@ -51,21 +52,17 @@ def _spec(deck, exe, **hf):
     return {
         "name": "openfast_mf", "kind": "controller", "fidelity": "multi", "variables": VARS[:1],
         "objectives": ["del_t"], "constraints": [{"name": "overspeed_ratio", "upper": 1.25}],
-        "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 60, "transient": 20,
+        "load_cases": {"mean_winds": [14], "seeds": 1, "duration": 100, "transient": 20,
                        "wind": {"field": "turbsim", "grid_points": 5}},
         "hf": {"backend": "openfast", "deck": str(deck), "executable": str(exe), "time_limit_s": 900,
                "initial_conditions": "iea15", **hf},
-        # one training run (x_init), 40 s after the transient
-        "dfsm": {"build": {"design_points": 0, "fit": {"transient": 20, "min_duration": 30, "margin": 0.01}}},
+        # one training run (x_init), 80 s after the transient: a DFSM fitted on 40 s replays its own
+        # run into negative power at ~40 s (benchmarks.openfast_fidelity, "LF start"), on 80 s it holds
+        "dfsm": {"build": {"design_points": 0, "fit": {"transient": 20, "min_duration": 60, "margin": 0.01}}},
         "optimizer": {"trust_region": {"max_iter": 1, "lf_maxiter": 3, "lf_fd_scheme": "forward"}},
     }
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect (issue #11, found at the merge of #10's physical band): the DFSM fitted on one "
-    "short OpenFAST run starts its LF case at its open-loop steady state, 12-13 rpm, above the "
-    "overspeed band (11.8 rpm), so the LF point fails at t = 0 and the study fails; the start state "
-    "should come from the training operating point (model.x_op), not the open-loop equilibrium"))
 def test_openfast_study_fits_its_dfsm_and_runs_mf_through_celery(stack, api, openfast_deck, openfast_exe,
                                                                   turbsim_exe):
     team_id, h = new_team(stack, "openfast")
@@ -101,10 +98,10 @@ def test_openfast_study_fits_its_dfsm_and_runs_mf_through_celery(stack, api, ope
     assert len(fields) == 1, fields
 
 
-def _bad_deck(src_fst: Path, tmp: Path) -> Path:
-    """A copy of the deck (links) whose ElastoDyn file OpenFAST refuses (NumBl = 7)."""
+def _edited_deck(src_fst: Path, tmp: Path, param: str, line: str) -> Path:
+    """A copy of the deck (links) whose ElastoDyn line ``param`` is replaced by ``line``."""
     src_root = src_fst.parents[1]
-    dst_root = tmp / "deck"
+    dst_root = tmp / f"deck-{param}"
     for d in src_root.iterdir():
         if d.is_dir():
             (dst_root / d.name).mkdir(parents=True, exist_ok=True)
@@ -116,9 +113,20 @@ def _bad_deck(src_fst: Path, tmp: Path) -> Path:
     ed = dst_root / src_fst.parent.name / "IEA-15-240-RWT-UMaineSemi_ElastoDyn.dat"
     text = ed.read_text()
     ed.unlink()
-    ed.write_text("".join("          7   NumBl       - Number of blades (-)\n" if " NumBl " in ln else ln
-                          for ln in text.splitlines(True)))
+    ed.write_text("".join(line if f" {param} " in ln else ln for ln in text.splitlines(True)))
     return dst_root / src_fst.parent.name / src_fst.name
+
+
+def _bad_deck(src_fst: Path, tmp: Path) -> Path:
+    """A deck OpenFAST refuses at input (NumBl = 7)."""
+    return _edited_deck(src_fst, tmp, "NumBl", "          7   NumBl       - Number of blades (-)\n")
+
+
+def _runaway_deck(src_fst: Path, tmp: Path) -> Path:
+    """A deck whose case diverges in OpenFAST's time integration: the rotor starts at 60 rpm
+    (8 x rated), the blade tips pass Mach 1 and AeroDyn's unsteady aerodynamics aborts the run
+    at its first step, with OpenFAST's own error."""
+    return _edited_deck(src_fst, tmp, "RotSpeed", "       60.0   RotSpeed    - Initial or fixed rotor speed (rpm)\n")
 
 
 def _high(deck, exe, **hf):
@@ -137,7 +145,8 @@ def test_openfast_failures_become_failed_evaluations_with_openfast_s_message(sta
     try:
         sid_bad = submit(api, h, _high(bad, openfast_exe, time_limit_s=300))
         sid_slow = submit(api, h, _high(openfast_deck, openfast_exe, time_limit_s=4))
-        bodies = [poll(api, h, sid, timeout=600) for sid in (sid_bad, sid_slow)]
+        sid_run = submit(api, h, _high(_runaway_deck(openfast_deck, tmp_path), openfast_exe, time_limit_s=300))
+        bodies = [poll(api, h, sid, timeout=600) for sid in (sid_bad, sid_slow, sid_run)]
     finally:
         w.stop()
     for b in bodies:
@@ -151,6 +160,13 @@ def test_openfast_failures_become_failed_evaluations_with_openfast_s_message(sta
     assert slow_row.state == "failed"
     assert "OpenFAST run failed" in slow_row.reason and "did not finish within 4 s and was killed" in slow_row.reason, \
         slow_row.reason
+    (run_row,) = [r for r in study_rows(stack, sid_run) if r.fidelity == "high"]
+    assert run_row.state == "failed"
+    # OpenFAST's own words: where the run diverged, why, and that it aborted
+    assert "OpenFAST run failed" in run_row.reason and "exited with status" in run_row.reason, run_row.reason
+    assert "Mach number exceeds 1.0" in run_row.reason, run_row.reason
+    assert "OpenFAST encountered an error at simulation time" in run_row.reason, run_row.reason
+    assert "Aborting OpenFAST" in run_row.reason, run_row.reason
 
 
 @pytest.mark.parametrize("exe, message", [
