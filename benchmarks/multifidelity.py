@@ -58,6 +58,7 @@ from dfsm_core.optimize import (
 from dfsm_core.optimize.drivers import run_high, run_low, run_multifidelity
 from dfsm_core.optimize.evaluators import ControllerEvaluator, solve_subproblem_batched
 from dfsm_core.optimize.problem import OptimizeWarning
+from dfsm_core.optimize.trust_region import hf_call_breakdown
 from dfsm_core.studies import fit_dfsm_at
 
 WINDS = (10.0, 12.0, 14.0, 16.0, 18.0)
@@ -69,7 +70,7 @@ STARTS = (
 )
 #: The MF method: FD slopes of 2 % of each range at every centre (rainflow DEL is not smooth
 #: below ~1 %), radius floor 2 %, a safety budget (reaching it is reported as not converged).
-MF_OPTIONS = TrustRegionOptions(initial_radius=0.25, fd_step=0.02, radius_tol=0.02, gtol=1e-3, max_hf=80)
+MF_OPTIONS = TrustRegionOptions(initial_radius=0.25, fd_step=0.05, radius_tol=0.02, gtol=1e-3, noise=0.003, max_hf=80)
 SOLVER_ROUNDS = 4
 #: HF-only and LF-only COBYQA: tight final radius, a budget it should not reach.
 HF_OPTIONS = SingleFidelityOptions(max_evals=250, initial_radius=0.2, radius_tol=1e-3)
@@ -103,6 +104,12 @@ def _mf(ev, x0):
                              solver=lambda s, f: solve_subproblem_batched(s, f, rounds=SOLVER_ROUNDS))
 
 
+def _fmt_breakdown(b: dict) -> str:
+    return (f"start {b['start']} (centre + slope), slope points {b['slope']}, trials accepted {b['accepted']} / "
+            f"rejected {b['rejected']} (at the floor {b['rejected_at_floor']}) / failed {b['failed']}; "
+            f"{b['criticality_steps']} criticality step(s), {b['after_criticality']} trial(s) after them")
+
+
 def _hf_batches(res) -> int:
     """Sequential HF rounds of a trust-region run: the start batch, then one per candidate
     and one per FD batch of an accepted centre (what n hifi workers wait for)."""
@@ -125,49 +132,97 @@ def _run_start(k: int) -> dict:
     # the MF evaluator keeps the DFSM's training runs (the HF evaluation of x_init) in its cache;
     # HF calls are counted by the trust region (distinct points asked for), not by cache misses
     mf_ev = fit_ev.replace(model=model)
-    # MF first (the figures that matter most are printed as soon as they exist)
-    t1 = time.perf_counter()
-    r_mf = _mf(mf_ev, x0)
-    mf_s = time.perf_counter() - t1
-    print(f"start {k}: MF {r_mf.n_hf} HF + {r_mf.n_lf} LF calls in {mf_s:.0f} s, DEL_t,HF "
-          f"{r_mf.metrics['del_t']:.6g}, overspeed {r_mf.metrics['overspeed_ratio']:.3f}, converged "
-          f"{r_mf.converged}: {r_mf.message}; x = {_fmt_x(r_mf.x)}", flush=True)
-    if k == 0:  # round-off: the same MF run with LF values perturbed by 1e-12 (HF cache shared)
-        r_p = _mf(_PerturbedLF(mf_ev, ROUNDOFF), x0)
-        out["mf_perturbed"] = {"x": r_p.x, "n_hf": r_p.n_hf, "converged": r_p.converged,
-                               "del_t_hf": r_p.metrics["del_t"], "message": r_p.message}
-        print(f"start 0: MF with LF x (1 + {ROUNDOFF:g}): DEL_t,HF {r_p.metrics['del_t']:.6g}, {r_p.n_hf} HF calls",
-              flush=True)
-    # HF only
-    hf_ev = fit_ev.replace(cache=InMemoryCache())
-    t2 = time.perf_counter()
-    r_hf = run_high(problem, hf_ev, x0, options=_CTX["hf_options"])
-    hf_s = time.perf_counter() - t2
-    print(f"start {k}: HF-only {r_hf.n_hf} HF calls in {hf_s:.0f} s, DEL_t,HF {r_hf.metrics['del_t']:.6g}, "
-          f"feasible {r_hf.feasible}: {r_hf.message}", flush=True)
-    # LF only
-    lf_ev = mf_ev.replace(cache=InMemoryCache())
-    r_lf = run_low(problem, lf_ev, x0, options=LF_OPTIONS)
-    # HF at the LF optimum (the MF and HF results are HF values already)
-    ver = fit_ev.replace(cache=InMemoryCache())
-    at_lf = ver.evaluate([dict(r_lf.x)], "high")[0].metrics
-    out.update(
-        lf={"x": r_lf.x, "n_lf": r_lf.n_lf, "converged": r_lf.converged, "message": r_lf.message,
-            "del_t_hf": at_lf["del_t"], "overspeed_hf": at_lf["overspeed_ratio"],
-            "feasible_hf": bool(at_lf["overspeed_ratio"] <= 1.25)},
-        mf={"x": r_mf.x, "n_hf": r_mf.n_hf, "n_lf": r_mf.n_lf, "hf_batches": _hf_batches(r_mf),
-            "converged": r_mf.converged, "status": r_mf.status, "message": r_mf.message,
-            "at_bounds": r_mf.at_bounds, "del_t_hf": r_mf.metrics["del_t"],
-            "overspeed_hf": r_mf.metrics["overspeed_ratio"], "feasible_hf": r_mf.feasible, "nit": r_mf.nit,
-            "wall_s": round(mf_s, 1)},
-        hf={"x": r_hf.x, "n_hf": r_hf.n_hf, "converged": r_hf.converged, "message": r_hf.message,
-            "at_bounds": r_hf.at_bounds, "del_t_hf": r_hf.metrics["del_t"],
-            "overspeed_hf": r_hf.metrics["overspeed_ratio"], "feasible_hf": r_hf.feasible,
-            "wall_s": round(hf_s, 1)},
-        t_hf_point_s=round(hf_ev.stats()["high"]["per_point_s"], 3),
-    )
+    if "mf" in _CTX["methods"]:  # MF first (the figures that matter most are printed as soon as they exist)
+        t1 = time.perf_counter()
+        r_mf = _mf(mf_ev, x0)
+        mf_s = time.perf_counter() - t1
+        brk = hf_call_breakdown(r_mf.history, r_mf.n_hf)
+        print(f"start {k}: MF {r_mf.n_hf} HF + {r_mf.n_lf} LF calls in {mf_s:.0f} s, DEL_t,HF "
+              f"{r_mf.metrics['del_t']:.6g}, overspeed {r_mf.metrics['overspeed_ratio']:.3f}, converged "
+              f"{r_mf.converged}: {r_mf.message}; x = {_fmt_x(r_mf.x)}", flush=True)
+        print(f"start {k}: MF HF calls: {_fmt_breakdown(brk)}", flush=True)
+        if _CTX.get("trace"):
+            for h in r_mf.history:
+                print(f"  it {h.iteration:>2} r {h.radius:.3g} |s| "
+                      f"{'-' if h.step_norm is None else f'{h.step_norm:.3g}'} "
+                      f"pred {'-' if h.predicted is None else f'{h.predicted:.3g}'} "
+                      f"act {'-' if h.actual is None else f'{h.actual:.3g}'} "
+                      f"rho {'-' if h.ratio is None else f'{h.ratio:.3g}'} merit {h.merit:.6g} "
+                      f"n_hf {h.n_hf} {h.note}", flush=True)
+        if k == 0:  # round-off: the same MF run with LF values perturbed by 1e-12 (HF cache shared)
+            r_p = _mf(_PerturbedLF(mf_ev, ROUNDOFF), x0)
+            out["mf_perturbed"] = {"x": r_p.x, "n_hf": r_p.n_hf, "converged": r_p.converged,
+                                   "del_t_hf": r_p.metrics["del_t"], "message": r_p.message}
+            print(f"start 0: MF with LF x (1 + {ROUNDOFF:g}): DEL_t,HF {r_p.metrics['del_t']:.6g}, "
+                  f"{r_p.n_hf} HF calls", flush=True)
+        out["mf"] = {"x": r_mf.x, "n_hf": r_mf.n_hf, "hf_breakdown": brk, "n_lf": r_mf.n_lf,
+                     "hf_batches": _hf_batches(r_mf), "converged": r_mf.converged, "status": r_mf.status,
+                     "message": r_mf.message, "at_bounds": r_mf.at_bounds, "del_t_hf": r_mf.metrics["del_t"],
+                     "overspeed_hf": r_mf.metrics["overspeed_ratio"], "feasible_hf": r_mf.feasible,
+                     "nit": r_mf.nit, "wall_s": round(mf_s, 1)}
+    if "hf" in _CTX["methods"]:
+        hf_ev = fit_ev.replace(cache=InMemoryCache())
+        t2 = time.perf_counter()
+        r_hf = run_high(problem, hf_ev, x0, options=_CTX["hf_options"])
+        hf_s = time.perf_counter() - t2
+        print(f"start {k}: HF-only {r_hf.n_hf} HF calls in {hf_s:.0f} s, DEL_t,HF {r_hf.metrics['del_t']:.6g}, "
+              f"feasible {r_hf.feasible}: {r_hf.message}", flush=True)
+        out["hf"] = {"x": r_hf.x, "n_hf": r_hf.n_hf, "converged": r_hf.converged, "message": r_hf.message,
+                     "at_bounds": r_hf.at_bounds, "del_t_hf": r_hf.metrics["del_t"],
+                     "overspeed_hf": r_hf.metrics["overspeed_ratio"], "feasible_hf": r_hf.feasible,
+                     "wall_s": round(hf_s, 1)}
+        out["t_hf_point_s"] = round(hf_ev.stats()["high"]["per_point_s"], 3)
+    if "lf" in _CTX["methods"]:
+        lf_ev = mf_ev.replace(cache=InMemoryCache())
+        r_lf = run_low(problem, lf_ev, x0, options=LF_OPTIONS)
+        # HF at the LF optimum (the MF and HF results are HF values already)
+        ver = fit_ev.replace(cache=InMemoryCache())
+        at_lf = ver.evaluate([dict(r_lf.x)], "high")[0].metrics
+        out["lf"] = {"x": r_lf.x, "n_lf": r_lf.n_lf, "converged": r_lf.converged, "message": r_lf.message,
+                     "del_t_hf": at_lf["del_t"], "overspeed_hf": at_lf["overspeed_ratio"],
+                     "feasible_hf": bool(at_lf["overspeed_ratio"] <= 1.25)}
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     return out
+
+
+def _noise_probe(problem, ev, x0, half: float = 0.1, points: int = 9) -> dict:
+    """Roughness of the HF metrics around ``x0``: along each variable, ``points`` HF runs on
+    ``x0 + t e_i``, ``|t| <= half`` of the range (one batch); a quadratic in ``t`` is fitted
+    per variable and the RMS residual (relative to the value at ``x0``) is the noise that no
+    smooth model explains. Returns ``{metric: [rms per variable]}`` and the median."""
+    import numpy as np
+
+    u0 = problem.to_unit(x0, "x0")
+    ts = np.linspace(-half, half, points)
+    pts, where = [], []
+    for i in range(u0.size):
+        for t in ts:
+            u = u0.copy()
+            u[i] = min(max(u[i] + t, 0.0), 1.0)
+            pts.append(problem.from_unit(u))
+            where.append((i, u[i] - u0[i]))
+    res = ev.evaluate(pts, "high")
+    out: dict = {}
+    for name in ("del_t", "overspeed_ratio"):
+        vals = np.array([r.metrics[name] for r in res])
+        ref = float(np.median(vals[[j for j, (i, t) in enumerate(where) if abs(t) < 1e-12]]))
+        rms = []
+        for i in range(u0.size):
+            idx = [j for j, (q, _) in enumerate(where) if q == i]
+            t = np.array([where[j][1] for j in idx])
+            y = vals[idx] / ref
+            coef = np.polyfit(t, y, 2)
+            rms.append(float(np.sqrt(np.mean((np.polyval(coef, t) - y) ** 2))))
+        out[name] = rms
+        out[name + "_median"] = float(np.median(rms))
+    return out
+
+
+def _baseline_key(args, hf_options) -> dict:
+    """What the HF-only and LF-only results depend on (not the MF options)."""
+    return {"winds": args.winds, "seeds": args.seeds, "duration": args.duration, "transient": args.transient,
+            "dt": args.dt, "fit": fit_options(args), "hf_options": hf_options.to_dict(),
+            "lf_options": LF_OPTIONS.to_dict(), "starts": [STARTS[i] for i in range(len(STARTS))]}
 
 
 def main(argv=None) -> dict:
@@ -181,6 +236,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--jobs", type=int, default=1, help="processes (one start each)")
     ap.add_argument("--hf-max-evals", type=int, default=HF_OPTIONS.max_evals,
                     help="budget of the HF-only runs (a smoke test only: the benchmark's is not reached)")
+    ap.add_argument("--methods", type=str, default="mf,hf,lf",
+                    help="which of mf, hf (HF-only), lf (LF-only) to run; the others come from --baseline")
+    ap.add_argument("--baseline", type=str, default=None,
+                    help="JSON file of HF-only and LF-only results: written after they run, read for the "
+                         "starts they are not run for (refused when winds, seeds, duration, options differ)")
+    ap.add_argument("--trace", action="store_true", help="print every MF iteration")
+    ap.add_argument("--noise", action="store_true",
+                    help="only measure the HF roughness around x_init (9 runs per variable over +-10 %% of "
+                         "its range, RMS residual of a quadratic fit, relative) and stop")
     add_fit_options(ap)
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", OptimizeWarning)
@@ -192,17 +256,26 @@ def main(argv=None) -> dict:
           f"transient {args.transient:g} s, dt {args.dt:g} s); Weibull mass covered {sum(cases.weights):.3f}",
           flush=True)
     fit_ev = ControllerEvaluator(cases, cache=InMemoryCache())
+    if args.noise:
+        t0 = time.perf_counter()
+        noise = _noise_probe(problem, fit_ev, STARTS[0])
+        noise.update(cases=len(cases), duration=args.duration, wall_s=round(time.perf_counter() - t0, 1))
+        print(json.dumps(noise))
+        return noise
     fit = {"margin": 0.01, **fit_options(args)}
     model, info = fit_dfsm_at(fit_ev, STARTS[0], fit=fit)
     print(f"DFSM: {info['hf_runs']} HF runs in {info['hf_s']:.1f} s, fit {info['fit_s']:.1f} s "
           f"(margin {info['margin']:g}, bins {info['winds']})", flush=True)
     hf_options = SingleFidelityOptions.from_dict({**HF_OPTIONS.to_dict(), "max_evals": args.hf_max_evals})
-    _CTX.update(problem=problem, cases=cases, model=model, fit_ev=fit_ev, hf_options=hf_options)
+    _CTX.update(problem=problem, cases=cases, model=model, fit_ev=fit_ev, hf_options=hf_options,
+                methods=set(args.methods.split(",")), trace=args.trace)
     starts = [int(s) for s in args.starts.split(",")]
     runs = []
 
     def done(r):  # each start's figures as soon as they exist (one JSON line per start)
         runs.append(r)
+        if not {"mf", "hf", "lf"} <= set(r):
+            return
         print(f"start {r['start']} done in {r['wall_s']:.0f} s: " + json.dumps(
             {"mf": {k: r["mf"][k] for k in ("n_hf", "hf_batches", "converged", "del_t_hf", "feasible_hf",
                                             "message")},
@@ -217,6 +290,49 @@ def main(argv=None) -> dict:
         for k in starts:
             done(_run_start(k))
     runs.sort(key=lambda r: r["start"])
+    if args.baseline:
+        import os
+        key = _baseline_key(args, hf_options)
+        base = {"key": key, "runs": {}}
+        if os.path.exists(args.baseline):
+            with open(args.baseline) as fh:
+                base = json.load(fh)
+            if base.get("key") != key:
+                raise SystemExit(f"--baseline {args.baseline}: made with other settings ({base.get('key')}); "
+                                 f"expected {key}")
+        for r in runs:
+            have = base["runs"].setdefault(str(r["start"]), {})
+            for m in ("hf", "lf", "t_hf_point_s"):
+                if m in r:
+                    have[m] = r[m]
+                elif m in have:
+                    r[m] = have[m]
+        with open(args.baseline, "w") as fh:
+            json.dump(base, fh, indent=1)
+    missing = [(r["start"], m) for r in runs for m in ("mf", "hf", "lf") if m not in r]
+    if missing:
+        print(f"partial run: no results for (start, method) {missing}; figures below use what exists", flush=True)
+        for r in runs:
+            for m in ("mf", "hf", "lf"):
+                r.setdefault(m, None)
+        r0m = next((r for r in runs if r.get("mf_perturbed")), None)
+        feas_hf = [r["hf"]["del_t_hf"] for r in runs if r["hf"] and r["hf"]["feasible_hf"]]
+        ref = min(feas_hf) if feas_hf else math.nan
+        result = {"partial": True, "starts": [r["x0"] for r in runs],
+                  "mf_converged": sum(1 for r in runs if r["mf"] and r["mf"]["converged"]),
+                  "hf_calls_mf": [r["mf"] and r["mf"]["n_hf"] for r in runs],
+                  "hf_breakdown_mf": [r["mf"] and r["mf"]["hf_breakdown"] for r in runs],
+                  "hf_calls_hf": [r["hf"] and r["hf"]["n_hf"] for r in runs],
+                  "del_t_mf": [r["mf"] and r["mf"]["del_t_hf"] for r in runs],
+                  "rel_gap_mf": [r["mf"] and r["mf"]["del_t_hf"] / ref - 1 for r in runs],
+                  "mf_messages": [r["mf"] and r["mf"]["message"] for r in runs],
+                  "x_mf": [r["mf"] and r["mf"]["x"] for r in runs],
+                  "roundoff_spread": None if r0m is None else
+                  abs(r0m["mf_perturbed"]["del_t_hf"] / r0m["mf"]["del_t_hf"] - 1),
+                  "ref_del_t": ref, "mf_options": MF_OPTIONS.to_dict(), "cases": len(cases),
+                  "wall_s": round(time.perf_counter() - t_start, 1)}
+        print(json.dumps(result))
+        return result
 
     feas_hf = [r["hf"]["del_t_hf"] for r in runs if r["hf"]["feasible_hf"]]
     ref = min(feas_hf) if feas_hf else math.nan
@@ -234,6 +350,7 @@ def main(argv=None) -> dict:
                   f"{'yes' if m['converged'] else 'no'}")
         print(f"  MF: {r['mf']['message']}; {r['mf']['hf_batches']} sequential HF batches; at bounds "
               f"{r['mf']['at_bounds']}")
+        print(f"  MF HF calls: {_fmt_breakdown(r['mf']['hf_breakdown'])}")
         print(f"  HF-only: {r['hf']['message']}")
     r0 = next((r for r in runs if "mf_perturbed" in r), None)
     spread = None
@@ -248,6 +365,7 @@ def main(argv=None) -> dict:
         "mf_converged": sum(1 for r in runs if r["mf"]["converged"]),
         "hf_calls_mf": hf_mf,
         "hf_batches_mf": [r["mf"]["hf_batches"] for r in runs],
+        "hf_breakdown_mf": [r["mf"]["hf_breakdown"] for r in runs],
         "hf_calls_hf": hf_hf,
         "lf_calls_mf": [r["mf"]["n_lf"] for r in runs],
         "lf_calls_lf": [r["lf"]["n_lf"] for r in runs],

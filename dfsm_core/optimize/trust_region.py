@@ -161,6 +161,7 @@ __all__ = [
     "TrustRegion",
     "solve_subproblem",
     "criticality",
+    "hf_call_breakdown",
     "STATUS_CONVERGED",
 ]
 
@@ -230,6 +231,12 @@ class TrustRegionOptions:
     fd_step : float
         Forward-difference step of the HF slope (``"fd"``), smallest sampling radius
         (``"regression"``).
+    noise : float
+        Noise of the scaled HF merit (the objective is scaled by its value at ``x0``, so a
+        relative noise of 0.5 % is 0.005); 0 for a smooth HF. A step whose predicted merit
+        reduction is within :meth:`TrustRegion.noise_bound` is no step: no HF evaluation is
+        spent on it, the radius shrinks, and at the floor the run has converged (status 3:
+        the first-order consistent model predicts no decrease the HF could show).
     fit_factor : float
         ``"regression"``: points within ``fit_factor * r`` of the centre enter the fit.
     lf_fd_step : float
@@ -259,6 +266,7 @@ class TrustRegionOptions:
     gradient: str = "fd"
     hessian: str = "sr1"
     fd_step: float = 0.02
+    noise: float = 0.0
     fit_factor: float = 1.0
     lf_fd_step: float = 5e-3
     lf_fd_scheme: str = "central"
@@ -292,6 +300,10 @@ class TrustRegionOptions:
         if not 0 <= self.eta_accept < self.eta_grow <= 1:
             raise ProblemError(f"options: need 0 <= eta_accept < eta_grow <= 1; got "
                                f"eta_accept={self.eta_accept!r}, eta_grow={self.eta_grow!r}")
+        if not (isinstance(self.noise, (int, float)) and not isinstance(self.noise, bool)
+                and math.isfinite(self.noise) and 0 <= self.noise < 1):
+            raise ProblemError(f"options.noise must be a number in [0, 1); got {self.noise!r}")
+        object.__setattr__(self, "noise", float(self.noise))
         if not (isinstance(self.feas_tol, (int, float)) and math.isfinite(self.feas_tol) and self.feas_tol >= 0):
             raise ProblemError(f"options.feas_tol must be a finite number >= 0; got {self.feas_tol!r}")
         for name in ("max_iter", "lf_maxiter"):
@@ -1179,9 +1191,9 @@ class TrustRegion:
         predicted = None
         if lf_vals is not None:
             predicted = merit_c - self._merit(sub.corrected(cand, lf_vals))
-        tol_f = o.ftol * (1.0 + abs(merit_c))
+        tol_f = max(o.ftol * (1.0 + abs(merit_c)), self.noise_bound(cand - uc))
         if step_norm <= o.xtol or predicted is None or predicted <= tol_f:
-            self._no_progress(merit_c, step_norm, predicted, lf_reason, common)
+            self._no_progress(merit_c, step_norm, predicted, lf_reason, common, tol_f)
             return
         j = self._add(cand, "candidate")
         e = s["archive"][j]
@@ -1192,8 +1204,22 @@ class TrustRegion:
         if self._state_of(e, "hf") != "none":  # repeated point: no new HF evaluation
             self._finish_step()
 
+    def noise_bound(self, d: np.ndarray) -> float:
+        """Merit change along the step ``d`` (unit box) that the HF noise can explain.
+
+        ``2 noise (1 + |d|_2 / h)``: twice the noise of one HF merit value (the ratio test
+        compares two) plus twice the error of the linear term ``E1 d`` made by the noise of
+        the forward differences of step ``h`` (``h = fd_step``; for ``"regression"`` the
+        sampling radius). Zero when ``options.noise`` is 0 (noise-free HF).
+        """
+        o = self.options
+        if o.noise <= 0.0:
+            return 0.0
+        h = o.fd_step if o.gradient == "fd" else self._sampling_radius()
+        return 2.0 * o.noise * (1.0 + float(np.linalg.norm(np.asarray(d, dtype=float))) / h)
+
     def _no_progress(self, merit_c: float, step_norm: float, predicted: float | None,
-                     lf_reason: str | None, common: dict) -> None:
+                     lf_reason: str | None, common: dict, tol_f: float = 0.0) -> None:
         """The subproblem found no worthwhile step: shrink the radius, or stop at the floor.
 
         The corrected model is first-order consistent, so a model that predicts no
@@ -1208,7 +1234,9 @@ class TrustRegion:
         elif lf_reason is not None:
             note = f"no usable candidate: {lf_reason}"
         else:
-            note = f"predicted merit reduction {predicted:.3g} below ftol={o.ftol:g}"
+            note = (f"predicted merit reduction {predicted:.3g} below ftol={o.ftol:g}" if o.noise <= 0.0 else
+                    f"predicted merit reduction {predicted:.3g} within the noise bound {tol_f:.3g} "
+                    f"(noise={o.noise:g})")
         if self._at_floor():
             self._record(merit=merit_c, accepted=False, predicted=predicted, new_radius=s["radius"],
                          note=note + " at the minimum radius", **common)
@@ -1330,6 +1358,56 @@ class TrustRegion:
                            feas_tol=self.options.feas_tol, success=converged, status=status, message=message,
                            n_lf=s["n_lf"], n_hf=s["n_hf"], nit=s["iteration"], history=self.history,
                            fidelity="multi", converged=converged)
+
+
+# ----------------------------------------------------------------------------- accounting
+def hf_call_breakdown(history: Sequence[IterationRecord | Mapping], n_hf: int) -> dict[str, int]:
+    """Where the HF evaluations of a trust-region run went, from its history.
+
+    Parameters
+    ----------
+    history : list of IterationRecord (or their dicts)
+        :attr:`OptimizeResult.history` of a multi-fidelity run.
+    n_hf : int
+        Total distinct HF evaluations of the run (:attr:`OptimizeResult.n_hf`).
+
+    Returns
+    -------
+    dict
+        ``start`` (the initial point and its slope points), ``slope`` (slope points at the
+        later centres), ``accepted`` / ``rejected`` / ``failed`` (HF evaluations of trial
+        steps by outcome), ``rejected_at_floor`` (rejected trials at the minimum radius),
+        ``criticality_steps`` (times the radius was cut by a criticality step) and
+        ``after_criticality`` (trial evaluations made after the first criticality step).
+        The counts add up to ``n_hf``.
+    """
+    recs = [h if isinstance(h, IterationRecord) else IterationRecord.from_dict(h) for h in history]
+    out = {"start": 0, "slope": 0, "accepted": 0, "rejected": 0, "failed": 0, "rejected_at_floor": 0,
+           "criticality_steps": 0, "after_criticality": 0}
+    prev_n = 0
+    prev_r = None
+    floor = min((h.radius for h in recs if h.radius is not None), default=None)
+    crit = False
+    for k, h in enumerate(recs):
+        delta = h.n_hf - prev_n
+        prev_n = h.n_hf
+        failed = h.note.startswith("high-fidelity evaluation failed")
+        trial = h.actual is not None or failed
+        if prev_r is not None and h.radius is not None and h.radius < prev_r * (1 - 1e-12):
+            out["criticality_steps"] += 1
+            crit = True
+        prev_r = h.new_radius
+        spent_trial = 1 if trial and delta > 0 else 0  # a repeated point costs no HF evaluation
+        out["start" if k == 0 else "slope"] += delta - spent_trial
+        if spent_trial:
+            key = "failed" if failed else ("accepted" if h.accepted else "rejected")
+            out[key] += 1
+            if key == "rejected" and floor is not None and h.radius <= floor * (1 + 1e-12):
+                out["rejected_at_floor"] += 1
+            if crit:
+                out["after_criticality"] += 1
+    out["start" if not recs else "slope"] += n_hf - prev_n
+    return out
 
 
 # ----------------------------------------------------------------------------- subproblem solver

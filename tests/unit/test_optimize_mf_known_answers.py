@@ -344,3 +344,61 @@ def test_the_other_slope_and_curvature_options_converge_too(gradient, hessian):
 
     res, _ = _run_mf(CIRCLE, _circle_lf, _circle_hf, dataclasses.replace(EXACT, gradient=gradient, hessian=hessian))
     assert res.converged and _scaled_error(CIRCLE, res.x, CIRCLE_X) <= 1e-3, res.message
+
+
+# ----------------------------------------------------------------------------- noisy HF
+def _rough(p, amp: float):
+    # a deterministic roughness of relative size ~amp on a short wave (like rainflow DEL:
+    # smooth at large scales, jagged at 1e-3 of the range), on the OFFSET pair's HF
+    x, y, z = p["x"], p["y"], p["z"]
+    return amp * (math.sin(997.0 * x + 2.0) + math.sin(1009.0 * y + 1.0) + math.sin(1013.0 * z)) / math.sqrt(1.5)
+
+
+def _offset_hf_rough(p):
+    f = _offset_hf(p)["f"]
+    return {"f": f * (1.0 + _rough(p, 1e-3))}
+
+
+#: Options of a noisy HF: FD step and radius floor for a relative noise of 1e-3.
+NOISY = TrustRegionOptions(fd_step=0.05, radius_tol=1e-2, lf_fd_step=1e-4, noise=2e-3)
+
+
+def test_noise_aware_stop_converges_near_the_optimum_without_a_tail_of_rejected_steps():
+    """With a rough HF (relative noise 1e-3) the run stops on the noise-aware test (status 3,
+    converged) close to x*; without ``noise`` it spends HF evaluations on steps the noise
+    rejects and shrinks down to the floor."""
+    res, ev = _run_mf(OFFSET, _offset_lf, _offset_hf_rough, NOISY)
+    assert res.converged and res.status == 3, res.message
+    assert "noise bound" in res.message, res.message
+    assert _scaled_error(OFFSET, res.x, OFFSET_X) <= 0.05, res.x
+    f_star = _offset_hf({"x": 1.0, "y": -0.5, "z": 2.0})["f"]
+    assert _offset_hf(res.x)["f"] <= f_star * (1 + 5e-3)  # within the noise-limited accuracy
+    plain, ev2 = _run_mf(OFFSET, _offset_lf, _offset_hf_rough,
+                         TrustRegionOptions(fd_step=0.05, radius_tol=1e-2, lf_fd_step=1e-4))
+    assert res.n_hf < plain.n_hf, (res.n_hf, plain.n_hf)
+
+
+def test_noise_bound_grows_with_the_step_and_is_zero_without_noise():
+    from dfsm_core.optimize import TrustRegion
+
+    tr = TrustRegion(OFFSET, options=NOISY)
+    assert tr.noise_bound(np.zeros(3)) == pytest.approx(2 * 2e-3)
+    assert tr.noise_bound(np.array([0.05, 0.0, 0.0])) == pytest.approx(2 * 2e-3 * 2)
+    assert TrustRegion(OFFSET, options=EXACT).noise_bound(np.ones(3)) == 0.0
+    with pytest.raises(Exception, match="options.noise"):
+        TrustRegionOptions(noise=-0.1)
+
+
+@pytest.mark.parametrize("name", ["rosenbrock", "circle"])
+def test_hf_call_breakdown_adds_up_to_the_hf_count(name):
+    from dfsm_core.optimize.trust_region import hf_call_breakdown
+
+    problem, lf, hf, _ = CASES[name]
+    res, ev = _run_mf(problem, lf, hf)
+    b = hf_call_breakdown(res.history, res.n_hf)
+    parts = b["start"] + b["slope"] + b["accepted"] + b["rejected"] + b["failed"]
+    assert parts == res.n_hf == ev.n_high, b
+    n = problem.n_vars
+    assert b["start"] == 1 + n  # the initial point and its forward differences
+    assert b["slope"] == n * b["accepted"]  # n forward differences at every accepted centre
+    assert b["accepted"] == sum(1 for h in res.history if h.accepted)
