@@ -70,7 +70,7 @@ STARTS = (
 )
 #: The MF method: FD slopes of 2 % of each range at every centre (rainflow DEL is not smooth
 #: below ~1 %), radius floor 2 %, a safety budget (reaching it is reported as not converged).
-MF_OPTIONS = TrustRegionOptions(initial_radius=0.25, fd_step=0.05, radius_tol=0.02, gtol=1e-3, noise=0.003, max_hf=80)
+MF_OPTIONS = TrustRegionOptions(initial_radius=0.25, fd_step=0.05, radius_tol=0.02, gtol=1e-3, noise=0.002, max_hf=80)
 SOLVER_ROUNDS = 4
 #: HF-only and LF-only COBYQA: tight final radius, a budget it should not reach.
 HF_OPTIONS = SingleFidelityOptions(max_evals=250, initial_radius=0.2, radius_tol=1e-3)
@@ -218,6 +218,27 @@ def _noise_probe(problem, ev, x0, half: float = 0.1, points: int = 9) -> dict:
     return out
 
 
+def _merge_baseline(path: str, key: dict, r: dict) -> None:
+    """Store the HF-only/LF-only results of run ``r`` in the baseline file, and fill those
+    ``r`` lacks from it (the file must have been made with the same ``key``)."""
+    import os
+
+    base = {"key": key, "runs": {}}
+    if os.path.exists(path):
+        with open(path) as fh:
+            base = json.load(fh)
+        if base.get("key") != key:
+            raise SystemExit(f"--baseline {path}: made with other settings ({base.get('key')}); expected {key}")
+    have = base["runs"].setdefault(str(r["start"]), {})
+    for m in ("hf", "lf", "t_hf_point_s"):
+        if m in r:
+            have[m] = r[m]
+        elif m in have:
+            r[m] = have[m]
+    with open(path, "w") as fh:
+        json.dump(base, fh, indent=1)
+
+
 def _baseline_key(args, hf_options) -> dict:
     """What the HF-only and LF-only results depend on (not the MF options)."""
     return {"winds": args.winds, "seeds": args.seeds, "duration": args.duration, "transient": args.transient,
@@ -274,6 +295,8 @@ def main(argv=None) -> dict:
 
     def done(r):  # each start's figures as soon as they exist (one JSON line per start)
         runs.append(r)
+        if args.baseline:  # saved per start: a cut run keeps the HF-only results it has
+            _merge_baseline(args.baseline, _baseline_key(args, hf_options), r)
         if not {"mf", "hf", "lf"} <= set(r):
             return
         print(f"start {r['start']} done in {r['wall_s']:.0f} s: " + json.dumps(
@@ -291,24 +314,8 @@ def main(argv=None) -> dict:
             done(_run_start(k))
     runs.sort(key=lambda r: r["start"])
     if args.baseline:
-        import os
-        key = _baseline_key(args, hf_options)
-        base = {"key": key, "runs": {}}
-        if os.path.exists(args.baseline):
-            with open(args.baseline) as fh:
-                base = json.load(fh)
-            if base.get("key") != key:
-                raise SystemExit(f"--baseline {args.baseline}: made with other settings ({base.get('key')}); "
-                                 f"expected {key}")
         for r in runs:
-            have = base["runs"].setdefault(str(r["start"]), {})
-            for m in ("hf", "lf", "t_hf_point_s"):
-                if m in r:
-                    have[m] = r[m]
-                elif m in have:
-                    r[m] = have[m]
-        with open(args.baseline, "w") as fh:
-            json.dump(base, fh, indent=1)
+            _merge_baseline(args.baseline, _baseline_key(args, hf_options), r)
     missing = [(r["start"], m) for r in runs for m in ("mf", "hf", "lf") if m not in r]
     if missing:
         print(f"partial run: no results for (start, method) {missing}; figures below use what exists", flush=True)

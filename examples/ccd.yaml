@@ -37,6 +37,6 @@ ccd:
 optimizer:
   # the first-order consistent trust region of examples/controller_mf.yaml for every weighted
   # problem; each Pareto point says whether its run converged or stopped on max_hf
-  trust_region: {initial_radius: 0.25, fd_step: 0.02, radius_tol: 0.02, gtol: 0.001}
+  trust_region: {initial_radius: 0.25, fd_step: 0.05, radius_tol: 0.02, gtol: 0.001, noise: 0.002}
   max_hf: 30                 # distinct HF evaluations per weighted problem (x0 included)
   subproblem: {solver: batched, rounds: 3}   # few, large LF batches

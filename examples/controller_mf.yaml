@@ -31,10 +31,12 @@ dfsm:
     fit: {margin: 0.01}
 optimizer:
   # one first-order consistent trust region: at every accepted centre the HF slope comes from
-  # forward differences of 2 % of each range (one batch of 4 HF points, one HF time on 4 hifi
+  # forward differences of 5 % of each range (one batch of 4 HF points, one HF time on 4 hifi
   # workers), the DFSM is corrected to match HF value and slope there (objective and
-  # overspeed constraint), and the run stops converged only on the criticality test at the
-  # minimum radius; reaching max_hf first is reported as "converged: no - HF budget of 40 reached"
-  trust_region: {initial_radius: 0.25, fd_step: 0.02, radius_tol: 0.02, gtol: 0.001}
+  # overspeed constraint); a step whose predicted reduction the DEL noise (noise: 0.002 of the
+  # x0 value) could explain costs no HF run, and the run stops converged only on a
+  # criticality test at the minimum radius; reaching max_hf first is reported as
+  # "converged: no - HF budget of 40 reached"
+  trust_region: {initial_radius: 0.25, fd_step: 0.05, radius_tol: 0.02, gtol: 0.001, noise: 0.002}
   max_hf: 40                 # distinct HF evaluations (x0 included): a safety budget
   subproblem: {solver: batched, rounds: 4}   # few, large LF batches

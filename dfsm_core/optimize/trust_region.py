@@ -60,6 +60,26 @@ correction's curvature is steady (LF = scaled HF plus a smooth bias, the usual D
 and costs up to 1.7x where it changes quickly (the wrong-sign pairs: a secant curvature
 over a long step is stale); ``hessian="none"`` keeps the LF curvature only.
 
+A noisy HF (``noise``)
+---------------------
+Rainflow-counted DEL is rough: around the paper's ``x_init`` on 3 winds x 1 seed x 200 s,
+a quadratic fit over +-10 % of each range leaves an RMS residual of 0.08-0.70 % of DEL_t
+(median 0.21 %; ``python -m benchmarks.multifidelity --noise``). Two consequences, measured
+on that study (``--methods mf --trace``, 3 starts):
+
+- with forward differences of 2 % the slope error from the noise, ``sqrt(2) 0.002 / 0.02``
+  ~ 0.15-0.5 per variable, dominates the slope; the corrected model then predicted merit
+  reductions of 6-19 % on steps where the HF fell by less than 1 % or rose, and the run
+  spent 7 of its 32 (start 0) and 7 of its 27 (start 1) HF evaluations on rejected trials,
+  shrinking the radius from 0.5 to the floor. The step is therefore set near the balance of
+  noise and truncation error, ``h ~ sqrt(noise / |f''|)``: 5 % of each range.
+- no trial is spent on a step the noise could explain: when the predicted reduction is at
+  most :meth:`TrustRegion.noise_bound` (the standard deviation of the actual reduction plus
+  that of the linear term's noise along the step), the radius shrinks without an HF
+  evaluation, and at the floor the run has converged (status 3). This is the criticality
+  test of a noisy function: the first-order consistent model predicts no decrease that
+  the HF could show within the trust region. With ``noise=0`` (the default) nothing changes.
+
 Subproblem, ratio test, radius
 ------------------------------
 The subproblem, solved by the caller in process (:func:`solve_subproblem`, or the batched
@@ -1205,18 +1225,20 @@ class TrustRegion:
             self._finish_step()
 
     def noise_bound(self, d: np.ndarray) -> float:
-        """Merit change along the step ``d`` (unit box) that the HF noise can explain.
+        """Merit change along the step ``d`` (unit box) that the HF noise alone can explain.
 
-        ``2 noise (1 + |d|_2 / h)``: twice the noise of one HF merit value (the ratio test
-        compares two) plus twice the error of the linear term ``E1 d`` made by the noise of
-        the forward differences of step ``h`` (``h = fd_step``; for ``"regression"`` the
-        sampling radius). Zero when ``options.noise`` is 0 (noise-free HF).
+        ``sqrt(2) noise sqrt(1 + (|d|_2 / h)^2)``: the standard deviation of the actual
+        reduction (a difference of two HF merit values, each with noise ``noise``) combined
+        with that of the linear term ``E1 d`` (forward differences of step ``h`` have an
+        error of standard deviation ``sqrt(2) noise / h`` per component; ``h = fd_step``, for
+        ``"regression"`` the sampling radius). Zero when ``options.noise`` is 0.
         """
         o = self.options
         if o.noise <= 0.0:
             return 0.0
         h = o.fd_step if o.gradient == "fd" else self._sampling_radius()
-        return 2.0 * o.noise * (1.0 + float(np.linalg.norm(np.asarray(d, dtype=float))) / h)
+        ratio = float(np.linalg.norm(np.asarray(d, dtype=float))) / h
+        return math.sqrt(2.0) * o.noise * math.sqrt(1.0 + ratio * ratio)
 
     def _no_progress(self, merit_c: float, step_norm: float, predicted: float | None,
                      lf_reason: str | None, common: dict, tol_f: float = 0.0) -> None:

@@ -359,14 +359,16 @@ def _offset_hf_rough(p):
     return {"f": f * (1.0 + _rough(p, 1e-3))}
 
 
-#: Options of a noisy HF: FD step and radius floor for a relative noise of 1e-3.
-NOISY = TrustRegionOptions(fd_step=0.05, radius_tol=1e-2, lf_fd_step=1e-4, noise=2e-3)
+#: Options of a noisy HF (RMS roughness 1e-3): FD step and radius floor for it, ``noise`` three
+#: times the RMS (measured: 22 HF evaluations and status 2 with noise 0, 1e-3 or 2e-3; 12 and
+#: status 3 with 3e-3, 0.38 % above f* against 0.04 %).
+NOISY = TrustRegionOptions(fd_step=0.05, radius_tol=1e-2, lf_fd_step=1e-4, noise=3e-3)
 
 
 def test_noise_aware_stop_converges_near_the_optimum_without_a_tail_of_rejected_steps():
-    """With a rough HF (relative noise 1e-3) the run stops on the noise-aware test (status 3,
-    converged) close to x*; without ``noise`` it spends HF evaluations on steps the noise
-    rejects and shrinks down to the floor."""
+    """With a rough HF (relative RMS roughness 1e-3) the run stops on the noise-aware test
+    (status 3, converged) close to x*; without ``noise`` it spends HF evaluations on steps the
+    noise rejects and shrinks down to the floor (status 2)."""
     res, ev = _run_mf(OFFSET, _offset_lf, _offset_hf_rough, NOISY)
     assert res.converged and res.status == 3, res.message
     assert "noise bound" in res.message, res.message
@@ -382,8 +384,9 @@ def test_noise_bound_grows_with_the_step_and_is_zero_without_noise():
     from dfsm_core.optimize import TrustRegion
 
     tr = TrustRegion(OFFSET, options=NOISY)
-    assert tr.noise_bound(np.zeros(3)) == pytest.approx(2 * 2e-3)
-    assert tr.noise_bound(np.array([0.05, 0.0, 0.0])) == pytest.approx(2 * 2e-3 * 2)
+    assert tr.noise_bound(np.zeros(3)) == pytest.approx(math.sqrt(2) * 3e-3)
+    assert tr.noise_bound(np.array([0.05, 0.0, 0.0])) == pytest.approx(math.sqrt(2) * 3e-3 * math.sqrt(2))
+    assert tr.noise_bound(np.array([0.0, 0.15, 0.2])) == pytest.approx(math.sqrt(2) * 3e-3 * math.sqrt(26))
     assert TrustRegion(OFFSET, options=EXACT).noise_bound(np.ones(3)) == 0.0
     with pytest.raises(Exception, match="options.noise"):
         TrustRegionOptions(noise=-0.1)
