@@ -18,8 +18,9 @@ How the slope is obtained (``gradient``)
 are evaluated in LF and HF, the HF ones as **one batch** (``n`` hifi workers take one HF
 time); ``E1[:, i] = (Δhf_i - Δlf_i) / h``. The step does not follow the radius: it is
 chosen for the noise of the metric (rainflow-counted DEL is not smooth below ~1 % of a
-variable's range; 2 % is the default, ``1e-6`` suits analytic problems). The slope error
-is ``h/2 |e''|`` at every centre, independent of where the run came from.
+variable's range; 2 % is the default, 5 % suits the DEL of short runs (see "A noisy HF"),
+``1e-6`` suits analytic problems). The slope error is ``h/2 |e''|`` at every centre,
+independent of where the run came from.
 
 ``"regression"``: an interpolation set in the sense of Conn, Scheinberg & Vicente
 (*Introduction to Derivative-Free Optimization*, ch. 6 and 10), kept poised *relative to
@@ -79,6 +80,19 @@ on that study (``--methods mf --trace``, 3 starts):
   evaluation, and at the floor the run has converged (status 3). This is the criticality
   test of a noisy function: the first-order consistent model predicts no decrease that
   the HF could show within the trust region. With ``noise=0`` (the default) nothing changes.
+
+Measured (same study, ``fd_step=0.05``, ``noise=0.002``; the per-start breakdown is printed
+by the benchmark): start 0 went from 32 HF evaluations (7 rejected trials) and DEL_t 5.615e7
+to 26 (1 rejected; 5 start, 16 slope points at 4 accepted centres, 4 accepted trials) and
+5.571e7; start 1 from 27 (7 rejected) and 6.055e7 to 21 (6 rejected) and 5.705e7; HF-only
+COBYQA from start 1 reached 5.541e7 in 51. A bound of twice the worst case,
+``2 noise (1 + |d|_1 / h)`` with ``noise=0.003``, stopped start 0 after 15 HF evaluations but
+5.7 % higher, so the bound is the one-standard-deviation one above. What is left: ``n`` slope
+points per accepted centre (first-order consistency at every centre costs ``n + 1`` HF
+evaluations per accepted step), and the roughness of the LF itself (a DFSM with a rainflow
+DEL): at start 1's last centre the model predicted a reduction of 0.0073-0.0076 at every
+radius from 0.095 down to 0.02, a step-size-independent offset of ``lf`` at the centre that
+the HF did not confirm (5 rejected trials).
 
 Subproblem, ratio test, radius
 ------------------------------
