@@ -68,8 +68,10 @@ STARTS = (
     dict(zip(NAMES, (0.24, 1.4, -12.0, 0.30))),
     dict(zip(NAMES, (0.14, 2.7, -22.0, 0.10))),
 )
-#: The MF method: FD slopes of 2 % of each range at every centre (rainflow DEL is not smooth
-#: below ~1 %), radius floor 2 %, a safety budget (reaching it is reported as not converged).
+#: The MF method: FD slopes of 5 % of each range at every centre (near the balance of the DEL
+#: roughness, 0.1-0.7 % of DEL_t by ``--noise``, and the truncation error), a noise bound of
+#: 0.002 (the median roughness: a predicted reduction within it costs no HF run), radius floor
+#: 2 %, a safety budget (reaching it is reported as not converged).
 MF_OPTIONS = TrustRegionOptions(initial_radius=0.25, fd_step=0.05, radius_tol=0.02, gtol=1e-3, noise=0.002, max_hf=80)
 SOLVER_ROUNDS = 4
 #: HF-only and LF-only COBYQA: tight final radius, a budget it should not reach.
