@@ -18,8 +18,9 @@ How the slope is obtained (``gradient``)
 are evaluated in LF and HF, the HF ones as **one batch** (``n`` hifi workers take one HF
 time); ``E1[:, i] = (Δhf_i - Δlf_i) / h``. The step does not follow the radius: it is
 chosen for the noise of the metric (rainflow-counted DEL is not smooth below ~1 % of a
-variable's range; 2 % is the default, ``1e-6`` suits analytic problems). The slope error
-is ``h/2 |e''|`` at every centre, independent of where the run came from.
+variable's range; 2 % is the default, 5 % suits the DEL of short runs (see "A noisy HF"),
+``1e-6`` suits analytic problems). The slope error is ``h/2 |e''|`` at every centre,
+independent of where the run came from.
 
 ``"regression"``: an interpolation set in the sense of Conn, Scheinberg & Vicente
 (*Introduction to Derivative-Free Optimization*, ch. 6 and 10), kept poised *relative to
@@ -59,6 +60,39 @@ first-order consistent; only its curvature changes). It halves the HF count wher
 correction's curvature is steady (LF = scaled HF plus a smooth bias, the usual DFSM case)
 and costs up to 1.7x where it changes quickly (the wrong-sign pairs: a secant curvature
 over a long step is stale); ``hessian="none"`` keeps the LF curvature only.
+
+A noisy HF (``noise``)
+---------------------
+Rainflow-counted DEL is rough: around the paper's ``x_init`` on 3 winds x 1 seed x 200 s,
+a quadratic fit over +-10 % of each range leaves an RMS residual of 0.08-0.70 % of DEL_t
+(median 0.21 %; ``python -m benchmarks.multifidelity --noise``). Two consequences, measured
+on that study (``--methods mf --trace``, 3 starts):
+
+- with forward differences of 2 % the slope error from the noise, ``sqrt(2) 0.002 / 0.02``
+  ~ 0.15-0.5 per variable, dominates the slope; the corrected model then predicted merit
+  reductions of 6-19 % on steps where the HF fell by less than 1 % or rose, and the run
+  spent 7 of its 32 (start 0) and 7 of its 27 (start 1) HF evaluations on rejected trials,
+  shrinking the radius from 0.5 to the floor. The step is therefore set near the balance of
+  noise and truncation error, ``h ~ sqrt(noise / |f''|)``: 5 % of each range.
+- no trial is spent on a step the noise could explain: when the predicted reduction is at
+  most :meth:`TrustRegion.noise_bound` (the standard deviation of the actual reduction plus
+  that of the linear term's noise along the step), the radius shrinks without an HF
+  evaluation, and at the floor the run has converged (status 3). This is the criticality
+  test of a noisy function: the first-order consistent model predicts no decrease that
+  the HF could show within the trust region. With ``noise=0`` (the default) nothing changes.
+
+Measured (same study, ``fd_step=0.05``, ``noise=0.002``; the per-start breakdown is printed
+by the benchmark): start 0 went from 32 HF evaluations (7 rejected trials) and DEL_t 5.615e7
+to 26 (1 rejected; 5 start, 16 slope points at 4 accepted centres, 4 accepted trials) and
+5.571e7; start 1 from 27 (7 rejected) and 6.055e7 to 21 (6 rejected) and 5.705e7; HF-only
+COBYQA from start 1 reached 5.541e7 in 51. A bound of twice the worst case,
+``2 noise (1 + |d|_1 / h)`` with ``noise=0.003``, stopped start 0 after 15 HF evaluations but
+5.7 % higher, so the bound is the one-standard-deviation one above. What is left: ``n`` slope
+points per accepted centre (first-order consistency at every centre costs ``n + 1`` HF
+evaluations per accepted step), and the roughness of the LF itself (a DFSM with a rainflow
+DEL): at start 1's last centre the model predicted a reduction of 0.0073-0.0076 at every
+radius from 0.095 down to 0.02, a step-size-independent offset of ``lf`` at the centre that
+the HF did not confirm (5 rejected trials).
 
 Subproblem, ratio test, radius
 ------------------------------
@@ -161,6 +195,7 @@ __all__ = [
     "TrustRegion",
     "solve_subproblem",
     "criticality",
+    "hf_call_breakdown",
     "STATUS_CONVERGED",
 ]
 
@@ -230,6 +265,12 @@ class TrustRegionOptions:
     fd_step : float
         Forward-difference step of the HF slope (``"fd"``), smallest sampling radius
         (``"regression"``).
+    noise : float
+        Noise of the scaled HF merit (the objective is scaled by its value at ``x0``, so a
+        relative noise of 0.5 % is 0.005); 0 for a smooth HF. A step whose predicted merit
+        reduction is within :meth:`TrustRegion.noise_bound` is no step: no HF evaluation is
+        spent on it, the radius shrinks, and at the floor the run has converged (status 3:
+        the first-order consistent model predicts no decrease the HF could show).
     fit_factor : float
         ``"regression"``: points within ``fit_factor * r`` of the centre enter the fit.
     lf_fd_step : float
@@ -259,6 +300,7 @@ class TrustRegionOptions:
     gradient: str = "fd"
     hessian: str = "sr1"
     fd_step: float = 0.02
+    noise: float = 0.0
     fit_factor: float = 1.0
     lf_fd_step: float = 5e-3
     lf_fd_scheme: str = "central"
@@ -292,6 +334,10 @@ class TrustRegionOptions:
         if not 0 <= self.eta_accept < self.eta_grow <= 1:
             raise ProblemError(f"options: need 0 <= eta_accept < eta_grow <= 1; got "
                                f"eta_accept={self.eta_accept!r}, eta_grow={self.eta_grow!r}")
+        if not (isinstance(self.noise, (int, float)) and not isinstance(self.noise, bool)
+                and math.isfinite(self.noise) and 0 <= self.noise < 1):
+            raise ProblemError(f"options.noise must be a number in [0, 1); got {self.noise!r}")
+        object.__setattr__(self, "noise", float(self.noise))
         if not (isinstance(self.feas_tol, (int, float)) and math.isfinite(self.feas_tol) and self.feas_tol >= 0):
             raise ProblemError(f"options.feas_tol must be a finite number >= 0; got {self.feas_tol!r}")
         for name in ("max_iter", "lf_maxiter"):
@@ -1179,9 +1225,9 @@ class TrustRegion:
         predicted = None
         if lf_vals is not None:
             predicted = merit_c - self._merit(sub.corrected(cand, lf_vals))
-        tol_f = o.ftol * (1.0 + abs(merit_c))
+        tol_f = max(o.ftol * (1.0 + abs(merit_c)), self.noise_bound(cand - uc))
         if step_norm <= o.xtol or predicted is None or predicted <= tol_f:
-            self._no_progress(merit_c, step_norm, predicted, lf_reason, common)
+            self._no_progress(merit_c, step_norm, predicted, lf_reason, common, tol_f)
             return
         j = self._add(cand, "candidate")
         e = s["archive"][j]
@@ -1192,8 +1238,24 @@ class TrustRegion:
         if self._state_of(e, "hf") != "none":  # repeated point: no new HF evaluation
             self._finish_step()
 
+    def noise_bound(self, d: np.ndarray) -> float:
+        """Merit change along the step ``d`` (unit box) that the HF noise alone can explain.
+
+        ``sqrt(2) noise sqrt(1 + (|d|_2 / h)^2)``: the standard deviation of the actual
+        reduction (a difference of two HF merit values, each with noise ``noise``) combined
+        with that of the linear term ``E1 d`` (forward differences of step ``h`` have an
+        error of standard deviation ``sqrt(2) noise / h`` per component; ``h = fd_step``, for
+        ``"regression"`` the sampling radius). Zero when ``options.noise`` is 0.
+        """
+        o = self.options
+        if o.noise <= 0.0:
+            return 0.0
+        h = o.fd_step if o.gradient == "fd" else self._sampling_radius()
+        ratio = float(np.linalg.norm(np.asarray(d, dtype=float))) / h
+        return math.sqrt(2.0) * o.noise * math.sqrt(1.0 + ratio * ratio)
+
     def _no_progress(self, merit_c: float, step_norm: float, predicted: float | None,
-                     lf_reason: str | None, common: dict) -> None:
+                     lf_reason: str | None, common: dict, tol_f: float = 0.0) -> None:
         """The subproblem found no worthwhile step: shrink the radius, or stop at the floor.
 
         The corrected model is first-order consistent, so a model that predicts no
@@ -1208,7 +1270,9 @@ class TrustRegion:
         elif lf_reason is not None:
             note = f"no usable candidate: {lf_reason}"
         else:
-            note = f"predicted merit reduction {predicted:.3g} below ftol={o.ftol:g}"
+            note = (f"predicted merit reduction {predicted:.3g} below ftol={o.ftol:g}" if o.noise <= 0.0 else
+                    f"predicted merit reduction {predicted:.3g} within the noise bound {tol_f:.3g} "
+                    f"(noise={o.noise:g})")
         if self._at_floor():
             self._record(merit=merit_c, accepted=False, predicted=predicted, new_radius=s["radius"],
                          note=note + " at the minimum radius", **common)
@@ -1330,6 +1394,56 @@ class TrustRegion:
                            feas_tol=self.options.feas_tol, success=converged, status=status, message=message,
                            n_lf=s["n_lf"], n_hf=s["n_hf"], nit=s["iteration"], history=self.history,
                            fidelity="multi", converged=converged)
+
+
+# ----------------------------------------------------------------------------- accounting
+def hf_call_breakdown(history: Sequence[IterationRecord | Mapping], n_hf: int) -> dict[str, int]:
+    """Where the HF evaluations of a trust-region run went, from its history.
+
+    Parameters
+    ----------
+    history : list of IterationRecord (or their dicts)
+        :attr:`OptimizeResult.history` of a multi-fidelity run.
+    n_hf : int
+        Total distinct HF evaluations of the run (:attr:`OptimizeResult.n_hf`).
+
+    Returns
+    -------
+    dict
+        ``start`` (the initial point and its slope points), ``slope`` (slope points at the
+        later centres), ``accepted`` / ``rejected`` / ``failed`` (HF evaluations of trial
+        steps by outcome), ``rejected_at_floor`` (rejected trials at the minimum radius),
+        ``criticality_steps`` (times the radius was cut by a criticality step) and
+        ``after_criticality`` (trial evaluations made after the first criticality step).
+        The counts add up to ``n_hf``.
+    """
+    recs = [h if isinstance(h, IterationRecord) else IterationRecord.from_dict(h) for h in history]
+    out = {"start": 0, "slope": 0, "accepted": 0, "rejected": 0, "failed": 0, "rejected_at_floor": 0,
+           "criticality_steps": 0, "after_criticality": 0}
+    prev_n = 0
+    prev_r = None
+    floor = min((h.radius for h in recs if h.radius is not None), default=None)
+    crit = False
+    for k, h in enumerate(recs):
+        delta = h.n_hf - prev_n
+        prev_n = h.n_hf
+        failed = h.note.startswith("high-fidelity evaluation failed")
+        trial = h.actual is not None or failed
+        if prev_r is not None and h.radius is not None and h.radius < prev_r * (1 - 1e-12):
+            out["criticality_steps"] += 1
+            crit = True
+        prev_r = h.new_radius
+        spent_trial = 1 if trial and delta > 0 else 0  # a repeated point costs no HF evaluation
+        out["start" if k == 0 else "slope"] += delta - spent_trial
+        if spent_trial:
+            key = "failed" if failed else ("accepted" if h.accepted else "rejected")
+            out[key] += 1
+            if key == "rejected" and floor is not None and h.radius <= floor * (1 + 1e-12):
+                out["rejected_at_floor"] += 1
+            if crit:
+                out["after_criticality"] += 1
+    out["start" if not recs else "slope"] += n_hf - prev_n
+    return out
 
 
 # ----------------------------------------------------------------------------- subproblem solver
