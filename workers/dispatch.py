@@ -22,6 +22,11 @@ sends the message only when no copy of it is still queued. It sets a Redis marke
 sends only if the marker was not there; the task deletes the marker when a worker takes the
 message (:func:`taken`). So a study that waits in a busy queue is not sent again every sweep.
 
+A cancelled study's messages are taken back (:meth:`CeleryDispatcher.purge_study`, through
+:func:`service.orchestration.studies.purge_cancelled`, which the API calls after the cancel's
+commit): removed from the Redis queues, or revoked by task id when a worker already reserved
+them.
+
 :class:`CeleryDispatcher` sends Celery messages (the fan-out is a chord whose callback is
 ``advance`` with an error callback that advances the study too, so a failed header task never
 hangs it). :class:`workers.executor.InProcessExecutor` runs the same functions in-process
@@ -29,10 +34,12 @@ hangs it). :class:`workers.executor.InProcessExecutor` runs the same functions i
 """
 from __future__ import annotations
 
+import base64
+import json
 import logging
-from typing import Sequence
+from typing import Callable, Optional, Sequence
 
-from service.store.worker_settings import CONTROL, HIFI, LOFI, get_worker_settings
+from service.store.worker_settings import CONTROL, HIFI, LOFI, QUEUES, get_worker_settings
 
 __all__ = ["CeleryDispatcher", "taken", "marker_key"]
 
@@ -91,6 +98,60 @@ class CeleryDispatcher:
             r = self._redis_client = redis.Redis.from_url(url, socket_timeout=5, socket_connect_timeout=5)
         return r
 
+    def purge_study(self, study_id: int, keep: Optional[Callable[[str, tuple], bool]] = None) -> dict:
+        """Take the queued messages of study ``study_id`` out of the broker (a cancelled study).
+
+        Every ``dfsm.advance``, ``dfsm.lofi`` and ``dfsm.hifi`` message of the study still waiting
+        in a queue (a Redis list, every priority step) is removed (``LREM`` of that exact message,
+        so one a worker takes at the same moment is either removed or taken, never both), its
+        ``send_once`` marker with it; those a worker already holds (reserved, in the transport's
+        ``unacked`` hash) are revoked by task id (``control.revoke``: the worker drops them
+        instead of running them). ``keep(task, args)`` True leaves a message alone (an HF row
+        that another study waits on). Without a Redis broker nothing is done. Returns
+        ``{"removed": [(task, args), ...], "revoked": [(task, args), ...]}``.
+        """
+        out: dict = {"removed": [], "revoked": []}
+        r = self._redis()
+        if r is None:
+            return out
+        sid = int(study_id)
+        prefix = str((self.app.conf.broker_transport_options or {}).get("global_keyprefix") or "")
+
+        def mine(raw) -> Optional[tuple[str, tuple, str]]:
+            try:
+                message = json.loads(raw)
+                task, args = _task_and_args(message)
+            except Exception:  # noqa: BLE001 - not a Celery message of ours
+                return None
+            where = _STUDY_ARG.get(task)
+            if where is None or len(args) <= where or args[where] != sid:
+                return None
+            if keep is not None and keep(task, args):
+                return None
+            return task, args, str((message.get("headers") or {}).get("id") or "")
+
+        for queue in QUEUES:
+            for key in [prefix + queue] + [f"{prefix}{queue}\x06\x16{p}" for p in (3, 6, 9)]:
+                for raw in r.lrange(key, 0, -1):
+                    hit = mine(raw)
+                    if hit is not None and r.lrem(key, 1, raw):
+                        out["removed"].append(hit[:2])
+                        task, args = hit[:2]
+                        r.delete(marker_key(task.split(".", 1)[1], *args[:2]))
+        revoke = []
+        for raw in r.hvals(prefix + "unacked"):
+            try:
+                payload = json.loads(raw)[0]
+            except Exception:  # noqa: BLE001
+                continue
+            hit = mine(json.dumps(payload))
+            if hit is not None and hit[2]:
+                revoke.append(hit[2])
+                out["revoked"].append(hit[:2])
+        if revoke:
+            self.app.control.revoke(revoke)
+        return out
+
     def send_once(self, name: str, *args) -> bool:
         """Send ``name(*args)`` unless a copy sent this way is still queued; True if sent."""
         r = self._redis()
@@ -104,6 +165,22 @@ class CeleryDispatcher:
                 logger.warning("could not check the queued marker of %s%s", name, args, exc_info=True)
         getattr(self, name)(*args)
         return True
+
+
+#: Which argument of a task is the study id (the tasks purged when a study is cancelled).
+_STUDY_ARG = {"dfsm.advance": 0, "dfsm.lofi": 0, "dfsm.hifi": 1}
+
+
+def _task_and_args(message: dict) -> tuple[str, tuple]:
+    """The task name and positional arguments of a Celery message (protocol 2, JSON, as the
+    Redis transport stores it: the body base64-encoded)."""
+    name = str((message.get("headers") or {}).get("task") or "")
+    body = message.get("body") or ""
+    if (message.get("properties") or {}).get("body_encoding") == "base64":
+        body = base64.b64decode(body)
+    decoded = json.loads(body)
+    args = decoded[0] if isinstance(decoded, list) else decoded.get("args", ())
+    return name, tuple(args)
 
 
 def marker_key(name: str, *args) -> str:

@@ -1,6 +1,6 @@
 """The embedded default: the tasks of :mod:`service.orchestration.runner` run in-process, without Redis.
 
-:class:`InProcessExecutor` is a :class:`~workers.dispatch.Dispatcher` backed by one FIFO
+:class:`InProcessExecutor` is a :class:`~service.orchestration.dispatch.Dispatcher` backed by one FIFO
 queue and one thread (or the caller's thread): ``dfsm run`` drains it in the foreground,
 ``dfsm serve`` (and the API tests) in a background thread. Work is done one task at a time
 in the order it was sent, so a study run this way is deterministic, and it is the very code

@@ -14,6 +14,8 @@ composition roots (:mod:`service.wiring`) and handed down.
 ``hifi(evaluation_id, study_id)``        one HF task alone (re-sent work)
 ``fit_model(model_id)``                  the fit of a DFSM model asked for over the API
 ``send_once(name, *args)`` (optional)    send unless a copy is still queued (the sweeper)
+``purge_study(study_id, keep)`` (opt.)   take a cancelled study's queued messages back
+                                         (:func:`~service.orchestration.studies.purge_cancelled`)
 =======================================  =================================================
 """
 from __future__ import annotations

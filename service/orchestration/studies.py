@@ -21,18 +21,17 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
-from sqlalchemy import update
+from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
 from dfsm_core.study_spec import FileAccess, SpecLimits
-from service.orchestration.study_specs import SUPPORTED_KINDS, normalize_spec
 
 from ..store import repository as repo
-from ..store.models import EvalState, Evaluation, Study, StudyStatus
-from ..store.models import Study
-from ..store.models import HFRequest, Iteration, ParetoPoint
+from ..store.models import EvalState, Evaluation, HFRequest, Iteration, ParetoPoint, Study, StudyStatus
+from .context import _studies_waiting_on
+from .study_specs import SUPPORTED_KINDS, normalize_spec
 
-__all__ = ["submit_study", "cancel_study", "resume_study", "study_rows", "kick",
+__all__ = ["submit_study", "cancel_study", "purge_cancelled", "resume_study", "study_rows", "kick",
            "NoOptimum", "get_optimum", "public_status", "delete_study"]
 
 logger = logging.getLogger(__name__)
@@ -121,6 +120,37 @@ def cancel_study(session: Session, team_id: int, study_id: int) -> Study:
         Missing or another team's ("Study not found").
     """
     return repo.request_cancel(session, team_id, study_id)
+
+
+def purge_cancelled(dispatcher: Any, session: Session, study_id: int) -> dict:
+    """After a study's cancellation was committed: take its queued messages out of the broker
+    (the dispatcher's optional ``purge_study``: :meth:`workers.dispatch.CeleryDispatcher.purge_study`;
+    the in-process executor has nothing to purge) and mark its
+    purged HF rows not queued (they no longer count against the team's queued-HF limit, and a
+    later study that wants them sends them again). An HF message whose row another study waits
+    on stays. The caller commits. Broker trouble is logged, never raised: the remaining
+    messages are skipped when a worker takes them."""
+    purge = getattr(dispatcher, "purge_study", None)
+    if purge is None:
+        return {"removed": [], "revoked": []}
+    team_id = session.scalar(select(Study.team_id).where(Study.id == int(study_id)))
+
+    def keep(task: str, args: tuple) -> bool:
+        return task == "dfsm.hifi" and bool(_studies_waiting_on(session, int(args[0]), team_id))
+
+    try:
+        out = purge(int(study_id), keep=keep)
+    except Exception:  # noqa: BLE001 - see the docstring
+        logger.warning("study %s: could not purge its queued messages", study_id, exc_info=True)
+        return {"removed": [], "revoked": []}
+    rows = sorted({int(args[0]) for task, args in out["removed"] + out["revoked"] if task == "dfsm.hifi"})
+    if rows:
+        session.execute(update(Evaluation).where(Evaluation.id.in_(rows), Evaluation.state == "pending")
+                        .values(queued_at=None).execution_options(synchronize_session=False))
+    if out["removed"] or out["revoked"]:
+        logger.info("study %s cancelled: %d queued message(s) removed, %d reserved one(s) revoked", study_id,
+                    len(out["removed"]), len(out["revoked"]))
+    return out
 
 
 def held_studies(session: Any, team_id: int, limit: int = 1) -> list[int]:
